@@ -1,0 +1,1 @@
+"""The `octodiff` command line."""

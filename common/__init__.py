@@ -1,0 +1,1 @@
+"""Transport-free core of octodiff: occupancy maps, their files, geometry and comparison."""

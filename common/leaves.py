@@ -1,0 +1,58 @@
+"""`LeafSet`: a map's leaves as flat arrays, the hand-over format between the occupancy map,
+its files (`.bt`/`.ot`) and comparison.
+
+Each leaf is a cube: the key of its minimum-corner cell (uint16 x 3, low ``16 - depth`` bits
+clear), its depth (16 = a single cell of the map's resolution, smaller = a pruned leaf covering
+``2 ** (16 - depth)`` cells per axis) and its log-odds (float32). Leaves never overlap. Sorted
+by Morton code of ``keys`` (x lowest bit) they are in OctoMap's depth-first order.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import numpy.typing as npt
+
+from octodiff.common.octree_keys import KEY_OFFSET, TREE_DEPTH, keys_to_morton
+
+
+@dataclass(frozen=True)
+class LeafSet:
+    resolution: float
+    keys: npt.NDArray[np.uint16]  # (N, 3) min-corner keys
+    depth: npt.NDArray[np.uint8]  # (N,)
+    log_odds: npt.NDArray[np.float32]  # (N,)
+
+    def __post_init__(self) -> None:
+        n = self.depth.shape[0]
+        if self.keys.shape != (n, 3) or self.log_odds.shape != (n,):
+            raise ValueError(
+                f"LeafSet arrays disagree: keys {self.keys.shape}, depth {self.depth.shape}, "
+                f"log_odds {self.log_odds.shape}"
+            )
+
+    def __len__(self) -> int:
+        return int(self.depth.shape[0])
+
+    @staticmethod
+    def empty(resolution: float) -> LeafSet:
+        return LeafSet(
+            resolution,
+            np.zeros((0, 3), np.uint16),
+            np.zeros(0, np.uint8),
+            np.zeros(0, np.float32),
+        )
+
+    def sizes(self) -> npt.NDArray[np.float64]:
+        """Edge length of each leaf in metres."""
+        return np.left_shift(1, TREE_DEPTH - self.depth.astype(np.int64)) * self.resolution
+
+    def centers(self) -> npt.NDArray[np.float64]:
+        half = 0.5 * np.left_shift(1, TREE_DEPTH - self.depth.astype(np.int64))
+        return (self.keys.astype(np.float64) - KEY_OFFSET + half[:, None]) * self.resolution
+
+    def sorted(self) -> LeafSet:
+        """The same leaves in OctoMap's depth-first (Morton) order."""
+        order = np.argsort(keys_to_morton(self.keys), kind="stable")
+        return LeafSet(self.resolution, self.keys[order], self.depth[order], self.log_odds[order])

@@ -1,0 +1,292 @@
+"""Ray casting for scan insertion, matching OctoMap's ``computeRayKeys`` bit for bit.
+
+OctoMap works in float32 points and double-precision DDA state; every cast and comparison
+below mirrors ``OcTreeBaseImpl::computeRayKeys`` and ``OccupancyOcTreeBase::computeUpdate``
+so that the set of cells a scan touches is the same as OctoMap's. Marks go into a per-scan
+scratch grid of 8^3 blocks over the scan's bounding box (0 none, 1 free, 2 occupied): the
+grid deduplicates cells within a scan and lets an occupied mark win over a free one.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+
+from octodiff.common.octree_keys import KEY_OFFSET
+
+MAX_STEPS = 3 * 65536  # a ray can never cross more cells than this in a 2^16 key space
+_BIG = 1.7976931348623157e308  # DBL_MAX, the "never" of the DDA
+
+
+@nb.njit(cache=True, inline="always")
+def _key(c: np.float32, res_factor: float) -> int:
+    return np.int64(math.floor(res_factor * np.float64(c))) + KEY_OFFSET
+
+
+@nb.njit(cache=True, inline="always")
+def _index(k0, dims, kx, ky, kz):  # type: ignore[no-untyped-def]
+    """Scratch index of a cell key (x fastest), or -1 outside the scratch box."""
+    x = kx - k0[0]
+    y = ky - k0[1]
+    z = kz - k0[2]
+    if x < 0 or y < 0 or z < 0 or x >= dims[0] or y >= dims[1] or z >= dims[2]:
+        return -1
+    return (z * dims[1] + y) * dims[0] + x
+
+
+@nb.njit(cache=True, inline="always")
+def _axis_init(k0, o, d, resolution):  # type: ignore[no-untyped-def]
+    """(step, tMax, tDelta) along one axis, with OctoMap's float/double mix."""
+    if d > 0.0:
+        step = 1
+    elif d < 0.0:
+        step = -1
+    else:
+        return 0, _BIG, _BIG
+    border = (np.float64(k0 - KEY_OFFSET) + 0.5) * resolution
+    border += np.float64(np.float32(step * resolution * 0.5))
+    return step, (border - np.float64(o)) / np.float64(d), resolution / abs(np.float64(d))
+
+
+@nb.njit(cache=True)
+def _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims):  # type: ignore[no-untyped-def]
+    """Mark the cells from origin o to end e (end cell excluded) as free (1)."""
+    lim = 2 * KEY_OFFSET
+    k0x, k0y, k0z = _key(ox, res_factor), _key(oy, res_factor), _key(oz, res_factor)
+    kex, key_, kez = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
+    if not (0 <= k0x < lim and 0 <= k0y < lim and 0 <= k0z < lim):
+        return
+    if not (0 <= kex < lim and 0 <= key_ < lim and 0 <= kez < lim):
+        return
+    if k0x == kex and k0y == key_ and k0z == kez:
+        return
+    idx = _index(k0, dims, k0x, k0y, k0z)
+    if idx < 0 or _index(k0, dims, kex, key_, kez) < 0:
+        return  # the caller's box holds origin and end cells; anything else is not ours
+    if scratch[idx] == 0:  # read first: rays share cells near the origin, keep lines shared
+        scratch[idx] = 1
+    dx = np.float32(ex - ox)
+    dy = np.float32(ey - oy)
+    dz = np.float32(ez - oz)
+    n2 = np.float32(np.float32(np.float32(dx * dx) + np.float32(dy * dy)) + np.float32(dz * dz))
+    length = np.float32(math.sqrt(np.float64(n2)))
+    dx = np.float32(dx / length)
+    dy = np.float32(dy / length)
+    dz = np.float32(dz / length)
+    sx, tx, ddx = _axis_init(k0x, ox, dx, resolution)
+    sy, ty, ddy = _axis_init(k0y, oy, dy, resolution)
+    sz, tz, ddz = _axis_init(k0z, oz, dz, resolution)
+    # Incremental scratch index. Every axis moves monotonically from the origin key towards
+    # the end key, so the end cell can only be reached after exactly n_end steps; the box
+    # (padded by one cell) holds the walk until the length test ends it.
+    stx, sty, stz = sx, sy * dims[0], sz * dims[0] * dims[1]
+    n_end = abs(kex - k0x) + abs(key_ - k0y) + abs(kez - k0z)
+    flen = np.float64(length)
+    size = scratch.shape[0]
+    cx, cy, cz = k0x, k0y, k0z
+    for n in range(1, MAX_STEPS):
+        if tx < ty:
+            if tx < tz:
+                cx += sx
+                idx += stx
+                tx += ddx
+            else:
+                cz += sz
+                idx += stz
+                tz += ddz
+        elif ty < tz:
+            cy += sy
+            idx += sty
+            ty += ddy
+        else:
+            cz += sz
+            idx += stz
+            tz += ddz
+        if n == n_end and cx == kex and cy == key_ and cz == kez:
+            return
+        if min(min(tx, ty), tz) > flen or not 0 <= idx < size:
+            return
+        if scratch[idx] == 0:
+            scratch[idx] = 1
+
+
+@nb.njit(cache=True, inline="always")
+def _clip_to_range(ox, oy, oz, px, py, pz, max_range):  # type: ignore[no-untyped-def]
+    """OctoMap's max-range rule: returns (end x, y, z, is_hit)."""
+    d0 = np.float32(px - ox)
+    d1 = np.float32(py - oy)
+    d2 = np.float32(pz - oz)
+    n2 = np.float32(np.float32(np.float32(d0 * d0) + np.float32(d1 * d1)) + np.float32(d2 * d2))
+    norm = math.sqrt(np.float64(n2))
+    if max_range < 0.0 or norm <= max_range:
+        return px, py, pz, True
+    inv = np.float32(norm)
+    r = np.float32(max_range)
+    return (
+        np.float32(ox + np.float32(np.float32(d0 / inv) * r)),
+        np.float32(oy + np.float32(np.float32(d1 / inv) * r)),
+        np.float32(oz + np.float32(np.float32(d2 / inv) * r)),
+        False,
+    )
+
+
+@nb.njit(cache=True, parallel=True)
+def mark_scan(points, origin, max_range, resolution, scratch, k0, dims):  # type: ignore[no-untyped-def]
+    """Mark one scan into ``scratch`` (a box of cells starting at key ``k0``, x fastest):
+    free cells of all rays in parallel, then the occupied end cells, which win."""
+    res_factor = 1.0 / resolution
+    n = points.shape[0]
+    hit = np.zeros(n, dtype=np.bool_)
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    for i in nb.prange(n):
+        ex, ey, ez, is_hit = _clip_to_range(
+            ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], max_range
+        )
+        hit[i] = is_hit
+        _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims)
+    for i in range(n):
+        if hit[i]:
+            j = _index(
+                k0, dims, _key(points[i, 0], res_factor), _key(points[i, 1], res_factor),
+                _key(points[i, 2], res_factor),
+            )  # fmt: skip
+            if j >= 0:
+                scratch[j] = 2
+
+
+@nb.njit(cache=True, parallel=True)
+def block_flags(scratch, dims, flags):  # type: ignore[no-untyped-def]
+    """flags[block] = 1 where the 8^3 block of the scratch box holds any mark."""
+    nbx, nby, nbz = dims[0] // 8, dims[1] // 8, dims[2] // 8
+    words = scratch.view(np.uint64)
+    wx = dims[0] // 8  # one uint64 word = 8 cells of a row
+    for bz in nb.prange(nbz):
+        for by in range(nby):
+            for bx in range(nbx):
+                any_ = np.uint64(0)
+                for lz in range(8):
+                    for ly in range(8):
+                        any_ |= words[((bz * 8 + lz) * dims[1] + by * 8 + ly) * wx + bx]
+                flags[(bz * nby + by) * nbx + bx] = 1 if any_ != 0 else 0
+
+
+@nb.njit(cache=True)
+def discretize_endpoints(points, resolution):  # type: ignore[no-untyped-def]
+    """OctoMap's ``computeDiscreteUpdate``: one ray per distinct end cell, aimed at the cell
+    centre, in first-seen order."""
+    res_factor = 1.0 / resolution
+    n = points.shape[0]
+    keys = np.empty(n, dtype=np.uint64)
+    for i in range(n):
+        kx = np.uint64(_key(points[i, 0], res_factor))
+        ky = np.uint64(_key(points[i, 1], res_factor))
+        kz = np.uint64(_key(points[i, 2], res_factor))
+        keys[i] = kx | (ky << np.uint64(16)) | (kz << np.uint64(32))
+    order = np.argsort(keys, kind="mergesort")
+    first = np.zeros(n, dtype=np.bool_)
+    for j in range(n):
+        if j == 0 or keys[order[j]] != keys[order[j - 1]]:
+            first[order[j]] = True
+    m = 0
+    for i in range(n):
+        if first[i]:
+            m += 1
+    out = np.empty((m, 3), dtype=np.float32)
+    k = 0
+    for i in range(n):
+        if first[i]:
+            for a in range(3):
+                kk = np.int64((keys[i] >> np.uint64(16 * a)) & np.uint64(0xFFFF))
+                out[k, a] = np.float32((np.float64(kk - KEY_OFFSET) + 0.5) * resolution)
+            k += 1
+    return out
+
+
+@nb.njit(cache=True)
+def prepare_scan(points, origin, max_range, resolution):  # type: ignore[no-untyped-def]
+    """One pass over a scan: drop non-finite points and points outside the key space, and
+    find the key box of everything the rays will touch (origin, range-clipped ends).
+    Returns (kept points, n non-finite, n outside, kmin, kmax)."""
+    res_factor = 1.0 / resolution
+    n = points.shape[0]
+    keep = np.zeros(n, dtype=np.bool_)
+    n_nan = 0
+    n_oob = 0
+    lim = 2 * KEY_OFFSET
+    kmin = np.empty(3, dtype=np.int64)
+    kmax = np.empty(3, dtype=np.int64)
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    kmin[0] = kmax[0] = _key(ox, res_factor)
+    kmin[1] = kmax[1] = _key(oy, res_factor)
+    kmin[2] = kmax[2] = _key(oz, res_factor)
+    m = 0
+    for i in range(n):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
+            n_nan += 1
+            continue
+        kx, ky, kz = _key(px, res_factor), _key(py, res_factor), _key(pz, res_factor)
+        if not (0 <= kx < lim and 0 <= ky < lim and 0 <= kz < lim):
+            n_oob += 1
+            continue
+        keep[i] = True
+        m += 1
+        ex, ey, ez, _ = _clip_to_range(ox, oy, oz, px, py, pz, max_range)
+        kx, ky, kz = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
+        kmin[0] = min(kmin[0], kx)
+        kmin[1] = min(kmin[1], ky)
+        kmin[2] = min(kmin[2], kz)
+        kmax[0] = max(kmax[0], kx)
+        kmax[1] = max(kmax[1], ky)
+        kmax[2] = max(kmax[2], kz)
+    out = np.empty((m, 3), dtype=np.float32)
+    j = 0
+    for i in range(n):
+        if keep[i]:
+            out[j, 0], out[j, 1], out[j, 2] = points[i, 0], points[i, 1], points[i, 2]
+            j += 1
+    for a in range(3):
+        kmin[a] = max(kmin[a] - 1, 0)
+        kmax[a] = min(kmax[a] + 1, lim - 1)
+    return out, n_nan, n_oob, kmin, kmax
+
+
+@nb.njit(cache=True)
+def discretize_in_box(points, resolution, scratch, k0, dims):  # type: ignore[no-untyped-def]
+    """`discretize_endpoints` using the (all-zero) scratch box to find distinct end cells;
+    leaves the scratch all-zero again. End cells outside the box (beyond max range) are
+    deduplicated by sorting instead."""
+    res_factor = 1.0 / resolution
+    n = points.shape[0]
+    idx = np.empty(n, dtype=np.int64)
+    keys = np.empty((n, 3), dtype=np.int64)
+    far = np.empty(n, dtype=np.uint64)
+    m = 0
+    nf = 0
+    for i in range(n):
+        kx = _key(points[i, 0], res_factor)
+        ky = _key(points[i, 1], res_factor)
+        kz = _key(points[i, 2], res_factor)
+        j = _index(k0, dims, kx, ky, kz)
+        if j < 0:
+            far[nf] = np.uint64(kx) | (np.uint64(ky) << np.uint64(16)) | (np.uint64(kz) << np.uint64(32))
+            nf += 1
+        elif scratch[j] == 0:
+            scratch[j] = 3
+            idx[m] = j
+            keys[m, 0], keys[m, 1], keys[m, 2] = kx, ky, kz
+            m += 1
+    for i in range(m):
+        scratch[idx[i]] = 0
+    fk = np.unique(far[:nf])
+    out = np.empty((m + fk.shape[0], 3), dtype=np.float32)
+    for i in range(m):
+        for a in range(3):
+            out[i, a] = np.float32((np.float64(keys[i, a] - KEY_OFFSET) + 0.5) * resolution)
+    for i in range(fk.shape[0]):
+        for a in range(3):
+            kk = np.int64((fk[i] >> np.uint64(16 * a)) & np.uint64(0xFFFF))
+            out[m + i, a] = np.float32((np.float64(kk - KEY_OFFSET) + 0.5) * resolution)
+    return out

@@ -1,0 +1,30 @@
+#!/usr/bin/env bash
+# Sets up octodiff from nothing on Debian 12 / Python 3.11: system packages, then .venv at the
+# repo root with the project installed in it (editable, so the checkout is what runs).
+#   ./install.sh         runtime only
+#   ./install.sh --dev   plus the test and benchmark tools (pytest, hypothesis, octomap-python)
+set -euo pipefail
+cd "$(dirname "$0")"
+
+extras=""
+[ "${1:-}" = "--dev" ] && extras="[dev]"
+
+# open3d needs libusb and libgomp at import time; venv needs python3-venv on Debian.
+sys_pkgs=(libusb-1.0-0 libgomp1 python3-venv python3-pip)
+missing=()
+for p in "${sys_pkgs[@]}"; do
+    dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")
+done
+if [ ${#missing[@]} -gt 0 ]; then
+    sudo=""
+    [ "$(id -u)" -ne 0 ] && sudo="sudo"
+    echo "installing system packages: ${missing[*]}" >&2
+    $sudo apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive $sudo apt-get install -y -qq "${missing[@]}" >/dev/null
+fi
+
+python=${PYTHON:-python3}
+[ -x .venv/bin/python ] || "$python" -m venv .venv
+.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip
+.venv/bin/python -m pip install -q --disable-pip-version-check -e ".${extras}"
+echo "octodiff installed in $(pwd)/.venv" >&2

@@ -1,0 +1,1 @@
+"""Zenoh adapters, one per service (ingest, mapper, comparator, clusterer, worldmodel, viz)."""

@@ -1,0 +1,225 @@
+"""OccupancyMap semantics, checked against OctoMap itself (octomap-python) where it can be."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from octodiff.common import octomap_reference as ref
+from octodiff.common.agreement import state_agreement
+from octodiff.common.camera import Intrinsics, depth_to_points
+from octodiff.common.leaves import LeafSet
+from octodiff.common.occupancy_map import CellState, OccupancyMap
+from octodiff.common.sensor_model import SensorModel
+
+HIT = np.float32(np.log(0.7 / 0.3))
+MISS = np.float32(np.log(0.4 / 0.6))
+
+
+def leaf_dict(leaves: LeafSet) -> dict[tuple[int, int, int, int], float]:
+    return {
+        (int(k[0]), int(k[1]), int(k[2]), int(d)): float(v)
+        for k, d, v in zip(leaves.keys, leaves.depth, leaves.log_odds, strict=True)
+    }
+
+
+def noisy_wall_scan(rng: np.random.Generator, n: int = 2000) -> tuple[np.ndarray, np.ndarray]:
+    pts = np.c_[
+        rng.uniform(-1, 1, n),
+        rng.uniform(-1, 1, n),
+        1.5 + 0.03 * rng.standard_normal(n) + 0.4 * (rng.random(n) < 0.15),
+    ]
+    return pts, rng.uniform(-0.1, 0.1, 3)
+
+
+def test_sensor_model_matches_octomap_defaults() -> None:
+    sm = SensorModel()
+    tree = ref.new_tree(0.1, sm)
+    assert sm.hit == np.float32(tree.getProbHitLog())
+    assert sm.miss == np.float32(tree.getProbMissLog())
+    assert sm.lo_min == np.float32(tree.getClampingThresMinLog())
+    assert sm.lo_max == np.float32(tree.getClampingThresMaxLog())
+    assert sm.lo_threshold == np.float32(0.0)
+    with pytest.raises(ValueError):
+        SensorModel(clamp_min=0.6)
+
+
+def test_single_ray_free_cells_and_occupied_end() -> None:
+    m = OccupancyMap(0.1)
+    m.insert_point_cloud([[1.05, 0.05, 0.05]], origin=[0.05, 0.05, 0.05])
+    xs = np.arange(0.05, 1.0, 0.1)
+    q = m.query(np.c_[xs, np.full_like(xs, 0.05), np.full_like(xs, 0.05)])
+    assert (q.state == CellState.FREE).all()
+    np.testing.assert_array_equal(q.log_odds, np.full(len(xs), MISS))
+    end = m.query([[1.05, 0.05, 0.05]])
+    assert end.state[0] == CellState.OCCUPIED and end.log_odds[0] == HIT
+    assert m.query([[1.15, 0.05, 0.05], [0.05, 0.15, 0.05]]).state.tolist() == [0, 0]
+
+
+def test_max_range_clears_only_up_to_range_and_marks_no_end() -> None:
+    m = OccupancyMap(0.1)
+    m.insert_point_cloud([[3.05, 0.05, 0.05]], origin=[0.05, 0.05, 0.05], max_range=1.0)
+    xs = np.arange(0.05, 3.1, 0.1)
+    q = m.query(np.c_[xs, np.full_like(xs, 0.05), np.full_like(xs, 0.05)])
+    assert (q.state[xs < 1.0] == CellState.FREE).all()
+    assert (q.state[xs > 1.1] == CellState.UNKNOWN).all()
+    assert not (q.state == CellState.OCCUPIED).any()
+
+
+def test_cell_hit_and_passed_in_one_scan_is_updated_once_as_occupied() -> None:
+    m = OccupancyMap(0.1)
+    # ray 1 ends in cell (0.55, 0.05, 0.05); ray 2 passes through it to x = 1.05
+    m.insert_point_cloud([[0.55, 0.05, 0.05], [1.05, 0.05, 0.05]], origin=[0.05, 0.05, 0.05])
+    q = m.query([[0.55, 0.05, 0.05], [0.35, 0.05, 0.05]])
+    assert q.log_odds.tolist() == [HIT, MISS]  # not HIT + MISS, not MISS twice
+
+
+def test_many_rays_through_a_cell_update_it_once() -> None:
+    m = OccupancyMap(0.1)
+    ends = np.c_[np.full(50, 2.0), np.linspace(-0.3, 0.3, 50), np.zeros(50)]
+    m.insert_point_cloud(ends, origin=[0.05, 0.05, 0.05])
+    assert m.query([[0.05, 0.05, 0.05]]).log_odds[0] == MISS
+
+
+def test_clamping_saturates_exactly() -> None:
+    sm = SensorModel()
+    m = OccupancyMap(0.1, sm)
+    for _ in range(30):
+        m.insert_point_cloud([[1.05, 0.05, 0.05]], origin=[0.05, 0.05, 0.05])
+    q = m.query([[1.05, 0.05, 0.05], [0.55, 0.05, 0.05]])
+    assert q.log_odds.tolist() == [sm.lo_max, sm.lo_min]
+
+
+@pytest.mark.parametrize("resolution,max_range", [(0.1, -1.0), (0.05, 1.6), (0.07, 1.45)])
+@pytest.mark.parametrize("discretize", [False, True])
+def test_exact_agreement_with_octomap(
+    rng: np.random.Generator, resolution: float, max_range: float, discretize: bool
+) -> None:
+    """Same scans, same parameters: the same leaves (pruned the same way) and the same
+    float32 log-odds as octomap-python, in both OctoMap's normal and discretize modes."""
+    tree = ref.new_tree(resolution)
+    ours = OccupancyMap(resolution)
+    for _ in range(4):
+        pts, origin = noisy_wall_scan(rng)
+        ref.insert(tree, pts, origin, max_range, discretize=discretize)
+        ours.insert_point_cloud(pts, origin, max_range, discretize=discretize)
+    theirs = leaf_dict(ref.tree_leaves(tree))
+    mine = leaf_dict(ours.leaves())
+    assert len(mine) == tree.getNumLeafNodes()
+    assert mine == theirs
+
+
+def test_pruning_collapses_and_expands_like_octomap() -> None:
+    """A region scanned until saturated prunes into large leaves; a new hit inside a pruned
+    leaf expands it, leaving its siblings at the old value, as OctoMap does."""
+    res = 0.05
+    origin = [0.025, 0.025, 0.025]
+    tree = ref.new_tree(res)
+    ours = OccupancyMap(res)
+    ys, zs = np.meshgrid(np.arange(-0.8, 0.8, 0.01), np.arange(-0.8, 0.8, 0.01))
+    wall = np.c_[np.full(ys.size, 2.0), ys.ravel(), zs.ravel()]
+    for _ in range(6):
+        ref.insert(tree, wall, origin)
+        ours.insert_point_cloud(wall, origin)
+    assert ours.num_coarse_leaves() > 0, "saturated free space should be pruned"
+    assert (ours.leaves().depth <= 13).any()
+    probe = [[1.225, 0.025, 0.025], [1.325, 0.125, 0.125]]  # two cells of one pruned leaf
+    before = ours.query(probe)
+    assert before.depth[0] <= 13 and before.depth[0] == before.depth[1]
+    ref.insert(tree, probe[:1], origin)  # a hit in the middle of the pruned free space
+    ours.insert_point_cloud(probe[:1], origin)
+    assert leaf_dict(ours.leaves()) == leaf_dict(ref.tree_leaves(tree))
+    after = ours.query(probe)
+    assert after.state[0] == CellState.FREE  # one hit on a clamped free cell stays free
+    assert after.log_odds[0] == np.float32(SensorModel().lo_min + HIT)
+    assert after.depth[0] == 16
+    assert after.log_odds[1] == before.log_odds[1]
+
+
+def test_real_kinect_frames_agree_with_octomap(data_dir) -> None:  # type: ignore[no-untyped-def]
+    """The three real Kinect frames, camera at the origin, at 0.02 m: >= 99 % of the known
+    volume has the same state as in octomap-python's map (it is in fact identical)."""
+    from octodiff.common.cloud_io import read_cloud
+
+    frames = sorted((data_dir / "pcl_kinect_sequence").glob("*.pcd"))
+    assert len(frames) == 3
+    tree = ref.new_tree(0.02)
+    ours = OccupancyMap(0.02)
+    dropped = 0
+    for f in frames:
+        scan = read_cloud(f)
+        ref.insert(tree, scan.points, [0, 0, 0], 4.0)
+        stats = ours.insert_point_cloud(scan.points, [0, 0, 0], 4.0)
+        dropped += stats.dropped_nonfinite
+    assert dropped > 0  # organised Kinect clouds carry NaN for pixels without depth
+    ag = state_agreement(ours.leaves(), ref.tree_leaves(tree))
+    assert ag.fraction >= 0.99
+    assert ag.union_cells > 50_000
+
+
+def test_depth_image_equals_back_projected_cloud(rng: np.random.Generator) -> None:
+    intr = Intrinsics.kinect_qvga()
+    depth = (1500 + 300 * rng.random((intr.height, intr.width))).astype(np.uint16)
+    depth[:20] = 0  # no return
+    pose = np.eye(4)
+    pose[:3, 3] = [0.3, -0.2, 0.5]
+    c, s = np.cos(0.3), np.sin(0.3)
+    pose[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    a = OccupancyMap(0.05)
+    stats = a.insert_depth_image(depth, intr, pose, depth_scale=1000.0, max_range=3.0)
+    assert stats.points == int((depth > 0).sum())
+    cam = depth_to_points(depth, intr, 1000.0)
+    world = cam @ pose[:3, :3].T + pose[:3, 3]
+    b = OccupancyMap(0.05)
+    b.insert_point_cloud(world, pose[:3, 3], 3.0)
+    assert leaf_dict(a.leaves()) == leaf_dict(b.leaves())
+
+
+def test_queries_boxes_and_bounds() -> None:
+    m = OccupancyMap(0.1)
+    m.insert_point_cloud([[1.05, 0.05, 0.05], [1.05, 0.25, 0.05]], origin=[0.05, 0.05, 0.05])
+    box = m.leaves_in_box([0.95, 0.0, 0.0], [1.1, 0.3, 0.1])
+    occ = box.log_odds >= 0
+    assert occ.sum() == 2
+    np.testing.assert_allclose(box.sizes(), 0.1)
+    lo, hi = m.bounds()  # type: ignore[misc]
+    np.testing.assert_allclose(lo, [0.0, 0.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(hi, [1.1, 0.3, 0.1], atol=1e-9)
+    assert m.memory_bytes() > 0
+    with pytest.raises(ValueError, match="empty box"):
+        m.leaves_in_box([1, 1, 1], [0, 0, 0])
+
+
+def test_pruned_leaf_counts_with_its_whole_volume() -> None:
+    leaves = LeafSet(
+        0.1,
+        np.array([[32768, 32768, 32768]], dtype=np.uint16),
+        np.array([13], dtype=np.uint8),
+        np.array([-2.0], dtype=np.float32),
+    )
+    m = OccupancyMap.from_leaves(leaves)
+    box = m.leaves_in_box([0.01, 0.01, 0.01], [0.02, 0.02, 0.02])
+    assert len(box) == 1 and box.depth[0] == 13
+    np.testing.assert_allclose(box.sizes() ** 3, 0.8**3)
+    q = m.query([[0.75, 0.05, 0.3], [0.85, 0.05, 0.3]])
+    assert q.state.tolist() == [CellState.FREE, CellState.UNKNOWN]
+    assert q.depth.tolist() == [13, -1]
+
+
+def test_bad_input_is_refused_or_counted() -> None:
+    with pytest.raises(ValueError, match="resolution"):
+        OccupancyMap(0.0)
+    with pytest.raises(ValueError, match="resolution"):
+        OccupancyMap(float("nan"))
+    m = OccupancyMap(0.1)
+    with pytest.raises(ValueError, match=r"shape \(N, 3\)"):
+        m.insert_point_cloud(np.zeros((5, 2)), [0, 0, 0])
+    with pytest.raises(ValueError, match="origin"):
+        m.insert_point_cloud(np.zeros((5, 3)), [0, np.nan, 0])
+    pts = np.array([[1.0, 0, 0], [np.nan, 0, 0], [np.inf, 1, 1], [1e9, 0, 0]])
+    stats = m.insert_point_cloud(pts, [0, 0, 0])
+    assert (stats.dropped_nonfinite, stats.dropped_out_of_bounds, stats.rays) == (2, 1, 1)
+    before = leaf_dict(m.leaves())
+    with pytest.raises(ValueError):
+        m.insert_point_cloud(np.zeros((3, 4)), [0, 0, 0])
+    assert leaf_dict(m.leaves()) == before  # a refused scan leaves the map as it was
