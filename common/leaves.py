@@ -46,11 +46,13 @@ class LeafSet:
 
     def sizes(self) -> npt.NDArray[np.float64]:
         """Edge length of each leaf in metres."""
-        return np.left_shift(1, TREE_DEPTH - self.depth.astype(np.int64)) * self.resolution
+        cells = np.left_shift(1, TREE_DEPTH - self.depth.astype(np.int64))
+        return np.asarray(cells * self.resolution, dtype=np.float64)
 
     def centers(self) -> npt.NDArray[np.float64]:
         half = 0.5 * np.left_shift(1, TREE_DEPTH - self.depth.astype(np.int64))
-        return (self.keys.astype(np.float64) - KEY_OFFSET + half[:, None]) * self.resolution
+        c = (self.keys.astype(np.float64) - KEY_OFFSET + half[:, None]) * self.resolution
+        return np.asarray(c, dtype=np.float64)
 
     def sorted(self) -> LeafSet:
         """The same leaves in OctoMap's depth-first (Morton) order."""

@@ -296,7 +296,7 @@ class OccupancyMap:
         return self.leaves(box_min, box_max)
 
     def is_occupied(self, log_odds: npt.ArrayLike) -> npt.NDArray[np.bool_]:
-        return np.asarray(log_odds) >= self._params[4]
+        return np.asarray(np.asarray(log_odds) >= self._params[4], dtype=np.bool_)
 
     # ------------------------------------------------------------------ summary
     def num_blocks(self) -> int:

@@ -24,7 +24,12 @@ import numba as nb
 import numpy as np
 import numpy.typing as npt
 from octodiff.common.leaves import LeafSet
-from octodiff.common.octree_keys import TREE_DEPTH, check_resolution
+from octodiff.common.octree_keys import (
+    TREE_DEPTH,
+    check_resolution,
+    keys_to_morton,
+    morton_to_keys,
+)
 
 __all__ = [
     "CLAMPING_MAX_LOG_ODDS",
@@ -32,8 +37,6 @@ __all__ = [
     "OctomapFile",
     "OctomapFormatError",
     "load_octomap",
-    "morton_decode",
-    "morton_encode",
     "read_octomap",
     "save_octomap",
     "write_bt",
@@ -80,66 +83,6 @@ class OctomapFile:
     num_nodes: int  # the header's size: inner nodes + leaves
     file_format: Literal["bt", "ot"] = "bt"
     colors: U8Array | None = None  # (N, 3) r, g, b per leaf, for ColorOcTree .ot files
-
-
-# --------------------------------------------------------------------------------------------
-# Morton codes. Kept private here (rather than octree_keys.keys_to_morton) because the file
-# layout depends on the exact order: bit 3i = x bit i, 3i+1 = y, 3i+2 = z, nothing above bit 47.
-
-
-@nb.njit(cache=True, inline="always")
-def _spread(v: Any) -> Any:
-    v = v & np.uint64(0xFFFF)
-    v = (v | (v << np.uint64(16))) & np.uint64(0x0000FF0000FF)
-    v = (v | (v << np.uint64(8))) & np.uint64(0x00F00F00F00F)
-    v = (v | (v << np.uint64(4))) & np.uint64(0x0C30C30C30C3)
-    v = (v | (v << np.uint64(2))) & np.uint64(0x249249249249)
-    return v
-
-
-@nb.njit(cache=True, inline="always")
-def _compact(v: Any) -> Any:
-    v = v & np.uint64(0x249249249249)
-    v = (v | (v >> np.uint64(2))) & np.uint64(0x0C30C30C30C3)
-    v = (v | (v >> np.uint64(4))) & np.uint64(0x00F00F00F00F)
-    v = (v | (v >> np.uint64(8))) & np.uint64(0x0000FF0000FF)
-    v = (v | (v >> np.uint64(16))) & np.uint64(0xFFFF)
-    return v
-
-
-@nb.njit(cache=True)
-def _encode_keys(keys: Any, out: Any) -> None:
-    for i in range(keys.shape[0]):
-        out[i] = (
-            _spread(np.uint64(keys[i, 0]))
-            | (_spread(np.uint64(keys[i, 1])) << np.uint64(1))
-            | (_spread(np.uint64(keys[i, 2])) << np.uint64(2))
-        )
-
-
-@nb.njit(cache=True)
-def _decode_codes(codes: Any, out: Any) -> None:
-    for i in range(codes.shape[0]):
-        c = codes[i]
-        out[i, 0] = _compact(c)
-        out[i, 1] = _compact(c >> np.uint64(1))
-        out[i, 2] = _compact(c >> np.uint64(2))
-
-
-def morton_encode(keys: npt.ArrayLike) -> U64Array:
-    """48-bit Morton codes of (N, 3) uint16 keys, x in the lowest bit."""
-    k = np.ascontiguousarray(keys, dtype=np.uint16).reshape(-1, 3)
-    out = np.empty(k.shape[0], dtype=np.uint64)
-    _encode_keys(k, out)
-    return out
-
-
-def morton_decode(codes: npt.ArrayLike) -> npt.NDArray[np.uint16]:
-    """Inverse of `morton_encode`."""
-    c = np.ascontiguousarray(codes, dtype=np.uint64).reshape(-1)
-    out = np.empty((c.shape[0], 3), dtype=np.uint16)
-    _decode_codes(c, out)
-    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -472,7 +415,7 @@ def read_octomap(
             colors = np.ascontiguousarray(arr[offs[:, None] + np.arange(4, 7)])
     leaves = LeafSet(
         hdr.resolution,
-        morton_decode(codes[:n_leaves]),
+        morton_to_keys(codes[:n_leaves]),
         depths[:n_leaves].copy(),
         log_odds,
     )
@@ -619,7 +562,7 @@ def _sorted_codes(leaves: LeafSet) -> tuple[U64Array, I64Array, npt.NDArray[np.i
         raise ValueError(
             f"leaf {bad}: key {keys[bad].tolist()} has bits set below its depth {depth[bad]}"
         )
-    codes = morton_encode(keys)
+    codes = keys_to_morton(keys)
     order: npt.NDArray[np.intp] | None = None
     if n > 1 and not np.all(codes[1:] > codes[:-1]):
         order = np.argsort(codes, kind="stable")

@@ -39,7 +39,9 @@ def coord_to_key(points: npt.ArrayLike, resolution: float) -> KeyArray:
     return keys.astype(np.uint16)
 
 
-def key_to_coord(keys: npt.ArrayLike, resolution: float, depth: npt.ArrayLike = TREE_DEPTH) -> FloatArray:
+def key_to_coord(
+    keys: npt.ArrayLike, resolution: float, depth: npt.ArrayLike = TREE_DEPTH
+) -> FloatArray:
     """Centres of the cells named by ``keys`` (min-corner keys) at ``depth``."""
     k = np.asarray(keys, dtype=np.float64)
     d = np.asarray(depth, dtype=np.int64)

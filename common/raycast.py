@@ -16,6 +16,9 @@ import numpy as np
 
 from octodiff.common.octree_keys import KEY_OFFSET
 
+# OpenMP first: the TBB layer pip ships is often too old and warns on every start.
+nb.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
+
 MAX_STEPS = 3 * 65536  # a ray can never cross more cells than this in a 2^16 key space
 _BIG = 1.7976931348623157e308  # DBL_MAX, the "never" of the DDA
 
@@ -271,7 +274,9 @@ def discretize_in_box(points, resolution, scratch, k0, dims):  # type: ignore[no
         kz = _key(points[i, 2], res_factor)
         j = _index(k0, dims, kx, ky, kz)
         if j < 0:
-            far[nf] = np.uint64(kx) | (np.uint64(ky) << np.uint64(16)) | (np.uint64(kz) << np.uint64(32))
+            far[nf] = (
+                np.uint64(kx) | (np.uint64(ky) << np.uint64(16)) | (np.uint64(kz) << np.uint64(32))
+            )
             nf += 1
         elif scratch[j] == 0:
             scratch[j] = 3

@@ -38,9 +38,11 @@ colour image is registered to the depth image and uses the same intrinsics).
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from statistics import NormalDist
 
 import numba as nb
 import numpy as np
@@ -134,7 +136,13 @@ class Render:
     object_ids: list[str]
     true_depth: npt.NDArray[np.float32]  # (H, W) m along the optical axis, inf = no hit
     dropout: npt.NDArray[np.uint8]  # (H, W) bit flags why a pixel has no depth (0 = has depth)
-    incidence: npt.NDArray[np.float32]  # (H, W) angle ray/normal (rad), nan = no hit
+    cos_incidence: npt.NDArray[np.float32]  # (H, W) |cos| of the angle ray/normal, nan = no hit
+
+    @property
+    def incidence(self) -> npt.NDArray[np.float32]:
+        """(H, W) angle between the ray and the surface normal (radians), nan = no hit."""
+        out: npt.NDArray[np.float32] = np.arccos(self.cos_incidence)
+        return out
 
     def object_id_image(self) -> npt.NDArray[np.object_]:
         """(H, W) array of object id strings ('' where nothing was hit)."""
@@ -153,12 +161,41 @@ def depth_edges(
     return out
 
 
-@nb.njit(cache=True)
+# fast-math without the no-NaN / no-Inf assumptions: the kernels test for missed rays (inf)
+_FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+
+@functools.cache
+def _normal_table() -> npt.NDArray[np.float32]:
+    """65536 standard normal quantiles at (i + 0.5) / 65536 (std 0.99999, tails +-4.3):
+    a uniform 16-bit random index into it is a standard normal draw, about 3x cheaper than
+    ``Generator.standard_normal`` for a VGA image."""
+    nd = NormalDist()
+    return np.array([nd.inv_cdf((i + 0.5) / 65536.0) for i in range(65536)], dtype=np.float32)
+
+
+@functools.cache
+def _angle_table() -> npt.NDArray[np.float64]:
+    """Nguyen's angle factor ``theta^2 / (pi/2 - theta)^2`` at 4097 values of cos(theta) in
+    [0, 1] (theta capped 1 mrad short of 90 deg)."""
+    th = np.minimum(np.arccos(np.linspace(0.0, 1.0, 4097)), math.pi / 2 - 1e-3)
+    out: npt.NDArray[np.float64] = th**2 / (math.pi / 2 - th) ** 2
+    return out
+
+
+def _gauss_indices(rng: np.random.Generator, shape: tuple[int, ...]) -> npt.NDArray[np.uint16]:
+    n = int(np.prod(shape))
+    return np.frombuffer(rng.bytes(2 * n), dtype=np.uint16).reshape(shape)
+
+
+@nb.njit(cache=True, fastmath=_FASTMATH)
 def _rays_kernel(
     rot: npt.NDArray[np.float32],
     origin: npt.NDArray[np.float32],
-    du: npt.NDArray[np.float32],
-    dv: npt.NDArray[np.float32],
+    du: npt.NDArray[np.uint16],
+    dv: npt.NDArray[np.uint16],
+    table: npt.NDArray[np.float32],
+    sigma: float,
     fx: float,
     fy: float,
     cx: float,
@@ -172,8 +209,8 @@ def _rays_kernel(
             x = u - cx
             y = v - cy
             if jitter:
-                x += du[v, u]
-                y += dv[v, u]
+                x += sigma * table[du[v, u]]
+                y += sigma * table[dv[v, u]]
             x /= fx
             y /= fy
             out[v, u, 0] = origin[0]
@@ -226,7 +263,7 @@ def _edge_kernel(
     return m
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, fastmath=_FASTMATH)
 def _post_kernel(
     t_hit: npt.NDArray[np.float32],
     normals: npt.NDArray[np.float32],
@@ -234,11 +271,13 @@ def _post_kernel(
     obj: npt.NDArray[np.int32],
     colours: npt.NDArray[np.float32],
     drop: npt.NDArray[np.uint8],
-    gauss: npt.NDArray[np.float32],
+    gauss: npt.NDArray[np.uint16],
+    table: npt.NDArray[np.float32],
     params: npt.NDArray[np.float64],
     depth: npt.NDArray[np.uint16],
     colour: npt.NDArray[np.uint8],
-    theta_out: npt.NDArray[np.float32],
+    angle_table: npt.NDArray[np.float64],
+    cos_out: npt.NDArray[np.float32],
 ) -> None:  # pragma: no cover - compiled
     """Per pixel: incidence angle, grazing test, axial noise, quantisation, range, mm depth,
     shading. ``drop`` comes in with the edge / speckle flags set."""
@@ -250,14 +289,14 @@ def _post_kernel(
     qc = params[7]
     zmin, zmax = params[8], params[9]
     graze_on = params[10] > 0.5
-    half_pi = 0.5 * np.pi
+    n_ang = angle_table.shape[0] - 1
     h, w = t_hit.shape
     for v in range(h):
         for u in range(w):
             z = t_hit[v, u]
             if not np.isfinite(z):
                 drop[v, u] = 1  # NO_HIT only
-                theta_out[v, u] = np.nan
+                cos_out[v, u] = np.nan
                 depth[v, u] = 0
                 colour[v, u, 0] = 20
                 colour[v, u, 1] = 20
@@ -268,22 +307,23 @@ def _post_kernel(
             c = abs(nx * dx + ny * dy + nz * dz) / np.sqrt(dx * dx + dy * dy + dz * dz)
             if c > 1.0:
                 c = 1.0
-            th = np.arccos(c)
-            theta_out[v, u] = th
+            cos_out[v, u] = c
             fl = drop[v, u]
             if graze_on and c < cos_graze:
                 fl |= 2
             zm = z
             if axial:
                 s = a + b * (z - z0) ** 2
-                if angle_term:
-                    tt = min(th, half_pi - 1e-3)
-                    s += 0.0001 / np.sqrt(max(z, 1e-3)) * tt * tt / ((half_pi - tt) ** 2)
+                if angle_term:  # 0.0001 / sqrt(z) * f(theta), f tabulated over cos(theta)
+                    x = c * n_ang
+                    i0 = min(int(x), n_ang - 1)
+                    fa = angle_table[i0] + (x - i0) * (angle_table[i0 + 1] - angle_table[i0])
+                    s += 0.0001 / np.sqrt(max(z, 1e-3)) * fa
                 var = s * s
                 if quant:
                     step = qc * z * z
                     var = max(var - step * step / 12.0, 0.0)
-                zm = z + gauss[v, u] * np.sqrt(var)
+                zm = z + table[gauss[v, u]] * np.sqrt(var)
             if quant:
                 k = np.rint(1.0 / (qc * max(zm, 1e-3)))
                 if k < 1.0:
@@ -316,7 +356,7 @@ class DepthCamera:
         self.intrinsics = intrinsics or Intrinsics.kinect_vga()
         self.noise = noise if noise is not None else NoiseConfig()
         self._colours = np.ascontiguousarray(object_colours(self.raycaster.scene), np.float32)
-        self._empty = np.empty((0, 0), dtype=np.float32)
+        self._empty = np.empty((0, 0), dtype=np.uint16)
 
     def rays(
         self, world_from_camera: npt.ArrayLike, rng: np.random.Generator | None = None
@@ -330,17 +370,16 @@ class DepthCamera:
         k = self.intrinsics
         du = dv = self._empty
         if rng is not None and self.noise.lateral and self.noise.lateral_px > 0:
-            s = np.float32(self.noise.lateral_px)
-            du = rng.standard_normal((k.height, k.width), dtype=np.float32)
-            du *= s
-            dv = rng.standard_normal((k.height, k.width), dtype=np.float32)
-            dv *= s
+            du = _gauss_indices(rng, (k.height, k.width))
+            dv = _gauss_indices(rng, (k.height, k.width))
         rays = np.empty((k.height, k.width, 6), dtype=np.float32)
         _rays_kernel(
             np.ascontiguousarray(m[:3, :3], dtype=np.float32),
             np.ascontiguousarray(m[:3, 3], dtype=np.float32),
             du,
             dv,
+            _normal_table(),
+            float(self.noise.lateral_px),
             float(k.fx),
             float(k.fy),
             float(k.cx),
@@ -365,7 +404,7 @@ class DepthCamera:
             if cfg.edge_prob < 1.0:
                 idx = idx[rng.random(idx.size) < cfg.edge_prob]
             drop.flat[idx] |= EDGE
-        gauss = rng.standard_normal(shape, dtype=np.float32) if cfg.axial else self._empty
+        gauss = _gauss_indices(rng, shape) if cfg.axial else self._empty
         if cfg.speckle and cfg.speckle_prob > 0:
             n = int(rng.binomial(drop.size, cfg.speckle_prob))
             drop.flat[rng.integers(0, drop.size, n)] |= SPECKLE
@@ -387,7 +426,7 @@ class DepthCamera:
         )
         depth = np.empty(shape, dtype=np.uint16)
         colour = np.empty(shape + (3,), dtype=np.uint8)
-        theta = np.empty(shape, dtype=np.float32)
+        cos_i = np.empty(shape, dtype=np.float32)
         _post_kernel(
             z_true,
             np.ascontiguousarray(hits.normals, dtype=np.float32),
@@ -396,10 +435,12 @@ class DepthCamera:
             self._colours,
             drop,
             gauss,
+            _normal_table(),
             params,
             depth,
             colour,
-            theta,
+            _angle_table(),
+            cos_i,
         )
         return Render(
             depth=depth,
@@ -408,7 +449,7 @@ class DepthCamera:
             object_ids=hits.object_ids,
             true_depth=z_true,
             dropout=drop,
-            incidence=theta,
+            cos_incidence=cos_i,
         )
 
 

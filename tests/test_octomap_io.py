@@ -11,13 +11,12 @@ import numpy as np
 import numpy.typing as npt
 import pytest
 from octodiff.common.leaves import LeafSet
+from octodiff.common.octree_keys import keys_to_morton, morton_to_keys
 from octodiff.common.octomap_io import (
     CLAMPING_MAX_LOG_ODDS,
     CLAMPING_MIN_LOG_ODDS,
     OctomapFormatError,
     load_octomap,
-    morton_decode,
-    morton_encode,
     read_octomap,
     save_octomap,
     write_bt,
@@ -51,7 +50,7 @@ def _leaves_of(tree: Any) -> tuple[LeafSet, npt.NDArray[np.bool_], npt.NDArray[n
             cols.append(leaf.getColor())
     a = np.array(rows, dtype=np.int64).reshape(-1, 4)
     keys = a[:, :3].astype(np.uint16)
-    order = np.argsort(morton_encode(keys), kind="stable")
+    order = np.argsort(keys_to_morton(keys), kind="stable")
     leaves = LeafSet(
         tree.getResolution(),
         keys[order],
@@ -116,10 +115,10 @@ def test_morton_matches_bit_interleave() -> None:
         for axis in range(3):
             b = (keys[:, axis].astype(np.uint64) >> np.uint64(bit)) & np.uint64(1)
             ref |= b << np.uint64(3 * bit + axis)
-    codes = morton_encode(keys)
+    codes = keys_to_morton(keys)
     np.testing.assert_array_equal(codes, ref)
     assert int(codes.max()) < 1 << 48
-    np.testing.assert_array_equal(morton_decode(codes), keys)
+    np.testing.assert_array_equal(morton_to_keys(codes), keys)
 
 
 # --------------------------------------------------------------------------------------------
@@ -136,7 +135,7 @@ def test_geb079_read_and_write_back_byte_identical(geb079: bytes) -> None:
     free = int((f.leaves.log_odds == np.float32(CLAMPING_MIN_LOG_ODDS)).sum())
     assert (occupied, free) == (143_729, 284_415)
     assert len(f.leaves) == occupied + free
-    codes = morton_encode(f.leaves.keys)
+    codes = keys_to_morton(f.leaves.keys)
     assert np.all(codes[1:] > codes[:-1]), "leaves come out in depth-first order"
     assert write_bt(f.leaves) == geb079
     assert load_octomap(GEB079).num_nodes == 532566

@@ -1,0 +1,32 @@
+"""`octodiff`: the command line. Each group of subcommands lives in its own module."""
+
+from __future__ import annotations
+
+import typer
+
+from octodiff.cli import map_cmd
+
+app = typer.Typer(
+    name="octodiff",
+    help="Spatial change detection and World Model sync for fleets of mobile robots.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+app.add_typer(map_cmd.app, name="map")
+
+
+@app.command()
+def version() -> None:
+    """Print the installed version."""
+    from importlib.metadata import version as v
+
+    typer.echo(v("octodiff"))
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
