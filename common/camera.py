@@ -3,6 +3,7 @@ z forward), with presets for Kinect v1 / Xtion class sensors."""
 
 from __future__ import annotations
 
+import numba as nb
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
@@ -59,3 +60,25 @@ def depth_to_points(
     pts[..., 1] = z * v[:, None]
     pts[..., 2] = z
     return pts.reshape(-1, 3)
+
+
+@nb.njit(cache=True, parallel=True)
+def _transform(points: np.ndarray, rot: np.ndarray, trans: np.ndarray, out: np.ndarray) -> None:
+    for i in nb.prange(points.shape[0]):
+        x, y, z = np.float64(points[i, 0]), np.float64(points[i, 1]), np.float64(points[i, 2])
+        for a in range(3):
+            out[i, a] = rot[a, 0] * x + rot[a, 1] * y + rot[a, 2] * z + trans[a]
+
+
+def transform_points(points: npt.ArrayLike, pose: npt.ArrayLike) -> npt.NDArray[np.float32]:
+    """``pose`` (4x4) applied to (N, 3) points, as float32; NaN rows stay NaN.
+
+    Compiled rather than a BLAS matmul: OpenBLAS threads keep spinning after a call and
+    starve the map's own parallel kernels on a small machine."""
+    p = np.ascontiguousarray(points, dtype=np.float32).reshape(-1, 3)
+    m = np.asarray(pose, dtype=np.float64)
+    if m.shape != (4, 4):
+        raise ValueError(f"pose must be 4x4, got {m.shape}")
+    out = np.empty_like(p)
+    _transform(p, np.ascontiguousarray(m[:3, :3]), np.ascontiguousarray(m[:3, 3]), out)
+    return out

@@ -16,6 +16,7 @@ into a scratch grid by compiled parallel code and applied block by block.
 from __future__ import annotations
 
 import enum
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -23,13 +24,14 @@ import numpy as np
 import numpy.typing as npt
 
 from octodiff.common import voxel_store as vs
-from octodiff.common.camera import Intrinsics, depth_to_points
+from octodiff.common.camera import Intrinsics, depth_to_points, transform_points
 from octodiff.common.leaves import LeafSet
 from octodiff.common.octree_keys import KEY_OFFSET, MAX_KEY, TREE_DEPTH, check_resolution
 from octodiff.common.raycast import (
     block_flags,
     discretize_endpoints,
     discretize_in_box,
+    mark_depth_fast,
     mark_scan,
     prepare_scan,
 )
@@ -79,6 +81,21 @@ def _as_origin(origin: npt.ArrayLike) -> npt.NDArray[np.float32]:
     if o.shape != (3,) or not np.all(np.isfinite(o)):
         raise ValueError(f"origin must be 3 finite numbers, got {origin!r}")
     return o.astype(np.float32)
+
+
+def _estimate_focal(grid: np.ndarray, origin: np.ndarray) -> float:
+    """Focal length in pixels of an organised cloud: 1 / median angle between the rays of
+    horizontally adjacent pixels."""
+    d = grid.astype(np.float64) - origin
+    n = np.linalg.norm(d, axis=2, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        u = d / n
+        cosang = (u[:, 1:] * u[:, :-1]).sum(axis=2)
+    cosang = cosang[np.isfinite(cosang)]
+    if cosang.size == 0:
+        raise ValueError("cannot estimate the focal length: no adjacent valid pixels")
+    ang = float(np.median(np.arccos(np.clip(cosang, -1.0, 1.0))))
+    return 1.0 / ang if ang > 0 else float("inf")
 
 
 class OccupancyMap:
@@ -152,45 +169,121 @@ class OccupancyMap:
         depth_scale: float = 1000.0,
         max_range: float = -1.0,
         *,
-        discretize: bool = False,
+        fast: bool = False,
     ) -> ScanStats:
         """Integrate a depth image: ``camera_pose`` is the 4x4 world-from-camera transform of
-        the optical frame (x right, y down, z forward); pixels without depth are skipped."""
+        the optical frame (x right, y down, z forward); pixels without depth are skipped.
+
+        ``fast=True`` traces each pixel's ray only where no coarser pixel grid already
+        covers it densely (see `insert_organized_cloud`)."""
         pose = np.asarray(camera_pose, dtype=np.float64)
         if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
             raise ValueError(f"camera_pose must be a finite 4x4 matrix, got shape {pose.shape}")
         cam = depth_to_points(depth, intrinsics, depth_scale)
-        cam = cam[np.isfinite(cam[:, 2])]
-        world = cam.astype(np.float64) @ pose[:3, :3].T + pose[:3, 3]
-        return self.insert_point_cloud(world, pose[:3, 3], max_range, discretize=discretize)
+        world = transform_points(cam, pose)
+        if fast:
+            grid = world.reshape(intrinsics.height, intrinsics.width, 3)
+            focal = min(intrinsics.fx, intrinsics.fy)
+            return self.insert_organized_cloud(grid, pose[:3, 3], max_range, focal=focal)
+        world = world[np.isfinite(cam[:, 2])]
+        return self.insert_point_cloud(world, pose[:3, 3], max_range)
+
+    def insert_organized_cloud(
+        self,
+        points: npt.ArrayLike,
+        origin: npt.ArrayLike,
+        max_range: float = -1.0,
+        *,
+        focal: float | None = None,
+        alpha: float = 0.7,
+    ) -> ScanStats:
+        """Fast mode for an organised cloud (H x W x 3, NaN where no return) seen from one
+        origin, e.g. a depth camera frame: the occupied cells are exactly those of
+        `insert_point_cloud`; free space is traced only where it is not already covered by
+        the rays of a coarser pixel grid less than ``alpha`` cells apart, so most of each
+        ray's near part is skipped. What it trades: free cells at the borders of the frustum
+        and of depth edges, where the skipped rays would have clipped a cell that no coarser
+        ray crosses (bench/mapping.py measures the agreement). ``focal``: the camera's focal
+        length in pixels (estimated from the cloud if not given)."""
+        grid = np.asarray(points)
+        if grid.ndim != 3 or grid.shape[2] != 3:
+            raise ValueError(f"an organised cloud must have shape (H, W, 3), got {grid.shape}")
+        h, w = grid.shape[:2]
+        pts = _as_points(grid.reshape(-1, 3))
+        o = _as_origin(origin)
+        if focal is None:
+            focal = _estimate_focal(pts.reshape(h, w, 3), o)
+        if not (focal > 0 and np.isfinite(focal)):
+            raise ValueError(f"focal must be a positive number of pixels, got {focal}")
+        if not 0 < alpha <= 0.7:
+            raise ValueError(f"alpha must be in (0, 0.7], got {alpha}")
+        okey = np.floor(o.astype(np.float64) / self.resolution) + KEY_OFFSET
+        if not ((okey >= 0) & (okey <= MAX_KEY)).all():
+            raise ValueError(f"origin {o.tolist()} is outside the map's key space")
+        kept, n_nan, n_oob, kmin, kmax = prepare_scan(pts, o, float(max_range), self.resolution)
+        if n_oob:  # out-of-key-space points: drop them as the exact path does
+            bad = ~np.isfinite(pts).all(axis=1)
+            keys = np.floor(pts.astype(np.float64) / self.resolution) + KEY_OFFSET
+            with np.errstate(invalid="ignore"):
+                bad |= ~((keys >= 0) & (keys <= MAX_KEY)).all(axis=1)
+            pts = pts.copy()
+            pts[bad] = np.nan
+        n_blocks = 0
+        if len(kept):
+            n_blocks = self._mark_and_apply(
+                lambda scratch, k0, dims: mark_depth_fast(
+                    pts, h, w, o, float(max_range), self.resolution, float(focal), alpha,
+                    scratch, k0, dims,
+                ),
+                kmin, kmax,
+            )
+        return ScanStats(h * w, int(len(kept)), int(n_nan), int(n_oob), n_blocks)
 
     def _trace_and_apply(
         self, pts: np.ndarray, o: np.ndarray, max_range: float, kmin: np.ndarray,
         kmax: np.ndarray, discretize: bool,
     ) -> int:
-        """Trace into the scratch box [kmin, kmax] (cell keys, rounded out to 8^3 blocks)
-        and apply."""
         res = self.resolution
-        k0 = (kmin >> 3) << 3
-        dims = ((kmax >> 3) << 3) + 8 - k0
-        slab = max(8, (SCRATCH_LIMIT_BYTES // int(dims[0] * dims[1])) // 8 * 8)
         if discretize:
+            k0, dims, slab = self._scratch_box(kmin, kmax)
             if slab >= dims[2]:
                 self._ensure_scratch(int(dims.prod()))
                 pts = discretize_in_box(pts, res, self._scratch, k0, dims)
             else:
                 pts = discretize_endpoints(pts, res)
+        return self._mark_and_apply(
+            lambda scratch, k0, dims: mark_scan(pts, o, max_range, res, scratch, k0, dims),
+            kmin, kmax,
+        )
+
+    def _scratch_box(
+        self, kmin: np.ndarray, kmax: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, int]:
+        """The cell box [kmin, kmax] rounded out to whole 8^3 blocks, and the z extent of
+        the slabs it is traced in so that one scratch grid stays under the limit."""
+        k0 = (kmin >> 3) << 3
+        dims = ((kmax >> 3) << 3) + 8 - k0
+        slab = max(8, (SCRATCH_LIMIT_BYTES // int(dims[0] * dims[1])) // 8 * 8)
+        return k0, dims, slab
+
+    def _mark_and_apply(
+        self,
+        mark: Callable[[np.ndarray, np.ndarray, np.ndarray], None],
+        kmin: np.ndarray,
+        kmax: np.ndarray,
+    ) -> int:
+        """Run a marking kernel over the scan's scratch box (slab by slab when it is too
+        large; each slab keeps only its own cells, so the result is the same) and apply."""
+        k0, dims, slab = self._scratch_box(kmin, kmax)
         touched_total = 0
         for z0 in range(int(k0[2]), int(k0[2] + dims[2]), slab):
-            # A scan too large for one scratch box is traced once per z slab; each slab
-            # keeps only its own cells, so the result is the same.
             sk0 = np.array([k0[0], k0[1], z0], dtype=np.int64)
             sdims = np.array([dims[0], dims[1], min(slab, int(k0[2] + dims[2]) - z0)])
             ncell = int(sdims.prod())
             self._ensure_scratch(ncell)
             scratch = self._scratch[:ncell]
             try:
-                mark_scan(pts, o, max_range, res, scratch, sk0, sdims)
+                mark(scratch, sk0, sdims)
                 flags = np.empty(ncell // vs.BLOCK_CELLS, dtype=np.uint8)
                 block_flags(scratch, sdims, flags)
                 touched_total += self._apply(scratch, flags, sk0, sdims)

@@ -53,22 +53,54 @@ def _axis_init(k0, o, d, resolution):  # type: ignore[no-untyped-def]
     return step, (border - np.float64(o)) / np.float64(d), resolution / abs(np.float64(d))
 
 
+@nb.njit(cache=True, inline="always")
+def _walk(scratch, idx, idx_end, n_end, flen, tD, dD, sD, iD, tA, dA, sA, iA, tB, dB, sB, iB):  # type: ignore[no-untyped-def]
+    """The incremental phase of OctoMap's DDA with axes given as (D)ominant, A, B.
+
+    OctoMap steps along the axis of smallest tMax; on ties z beats y beats x (the order its
+    nested comparisons imply); the axis ids iD/iA/iB keep that rule. Testing the dominant
+    axis first keeps the branch predictable, which is most of the speed. ``idx`` is the
+    scratch index (x fastest), stepped by the signed strides sD/sA/sB. Every axis moves
+    monotonically towards the end cell, so it can only be reached after exactly ``n_end``
+    steps; the scratch box (origin and end cells padded by one) holds the walk until the
+    length test ends it, and the bounds test guards memory regardless."""
+    size = scratch.shape[0]
+    for n in range(1, MAX_STEPS):
+        if (tD < tA or (tD == tA and iD > iA)) and (tD < tB or (tD == tB and iD > iB)):
+            tD += dD
+            idx += sD
+        elif tA < tB or (tA == tB and iA > iB):
+            tA += dA
+            idx += sA
+        else:
+            tB += dB
+            idx += sB
+        if n == n_end and idx == idx_end:
+            return
+        if min(min(tD, tA), tB) > flen or not 0 <= idx < size:
+            return
+        if scratch[idx] == 0:  # read first: rays share cells near the origin
+            scratch[idx] = 1
+
+
 @nb.njit(cache=True)
 def _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims):  # type: ignore[no-untyped-def]
-    """Mark the cells from origin o to end e (end cell excluded) as free (1)."""
+    """Mark the cells from origin o to end e (end cell excluded) as free (1), exactly the
+    cells of OctoMap's ``computeRayKeys``."""
     lim = 2 * KEY_OFFSET
     k0x, k0y, k0z = _key(ox, res_factor), _key(oy, res_factor), _key(oz, res_factor)
     kex, key_, kez = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
-    if not (0 <= k0x < lim and 0 <= k0y < lim and 0 <= k0z < lim):
-        return
-    if not (0 <= kex < lim and 0 <= key_ < lim and 0 <= kez < lim):
-        return
-    if k0x == kex and k0y == key_ and k0z == kez:
+    inside = (
+        0 <= k0x < lim and 0 <= k0y < lim and 0 <= k0z < lim
+        and 0 <= kex < lim and 0 <= key_ < lim and 0 <= kez < lim
+    )  # fmt: skip
+    if not inside or (k0x == kex and k0y == key_ and k0z == kez):
         return
     idx = _index(k0, dims, k0x, k0y, k0z)
-    if idx < 0 or _index(k0, dims, kex, key_, kez) < 0:
+    idx_end = _index(k0, dims, kex, key_, kez)
+    if idx < 0 or idx_end < 0:
         return  # the caller's box holds origin and end cells; anything else is not ours
-    if scratch[idx] == 0:  # read first: rays share cells near the origin, keep lines shared
+    if scratch[idx] == 0:
         scratch[idx] = 1
     dx = np.float32(ex - ox)
     dy = np.float32(ey - oy)
@@ -81,38 +113,16 @@ def _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dim
     sx, tx, ddx = _axis_init(k0x, ox, dx, resolution)
     sy, ty, ddy = _axis_init(k0y, oy, dy, resolution)
     sz, tz, ddz = _axis_init(k0z, oz, dz, resolution)
-    # Incremental scratch index. Every axis moves monotonically from the origin key towards
-    # the end key, so the end cell can only be reached after exactly n_end steps; the box
-    # (padded by one cell) holds the walk until the length test ends it.
     stx, sty, stz = sx, sy * dims[0], sz * dims[0] * dims[1]
     n_end = abs(kex - k0x) + abs(key_ - k0y) + abs(kez - k0z)
-    flen = np.float64(length)
-    size = scratch.shape[0]
-    cx, cy, cz = k0x, k0y, k0z
-    for n in range(1, MAX_STEPS):
-        if tx < ty:
-            if tx < tz:
-                cx += sx
-                idx += stx
-                tx += ddx
-            else:
-                cz += sz
-                idx += stz
-                tz += ddz
-        elif ty < tz:
-            cy += sy
-            idx += sty
-            ty += ddy
-        else:
-            cz += sz
-            idx += stz
-            tz += ddz
-        if n == n_end and cx == kex and cy == key_ and cz == kez:
-            return
-        if min(min(tx, ty), tz) > flen or not 0 <= idx < size:
-            return
-        if scratch[idx] == 0:
-            scratch[idx] = 1
+    fl = np.float64(length)
+    ax, ay, az = abs(dx), abs(dy), abs(dz)
+    if ax >= ay and ax >= az:
+        _walk(scratch, idx, idx_end, n_end, fl, tx, ddx, stx, 0, ty, ddy, sty, 1, tz, ddz, stz, 2)
+    elif ay >= az:
+        _walk(scratch, idx, idx_end, n_end, fl, ty, ddy, sty, 1, tx, ddx, stx, 0, tz, ddz, stz, 2)
+    else:
+        _walk(scratch, idx, idx_end, n_end, fl, tz, ddz, stz, 2, tx, ddx, stx, 0, ty, ddy, sty, 1)
 
 
 @nb.njit(cache=True, inline="always")
@@ -295,3 +305,134 @@ def discretize_in_box(points, resolution, scratch, k0, dims):  # type: ignore[no
             kk = np.int64((fk[i] >> np.uint64(16 * a)) & np.uint64(0xFFFF))
             out[m + i, a] = np.float32((np.float64(kk - KEY_OFFSET) + 0.5) * resolution)
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# Fast mode for organised depth images: skip the redundant near part of rays.
+#
+# Near the camera the rays of neighbouring pixels are far closer together than a cell, so
+# they all cross the same cells. A pixel on the 2^L-pixel subgrid stands in for its
+# neighbours as long as that subgrid's rays are less than ``alpha`` cells apart, i.e. up to
+# the distance R_L = alpha * res * f / 2^L. So each pixel's ray is traced only from where the
+# next coarser subgrid stops being dense enough (or from where a coarser neighbour's ray ends:
+# a depth edge), to its end. A cube of side s always shows a disc of radius s/2 to a ray, so
+# a grid of rays with spacing <= s/sqrt(2) crosses every cell inside the bundle: the free
+# cells differ from the exact mode only at the frustum's and depth edges' borders. End cells
+# (occupied) are all marked, as in the exact mode.
+
+FAST_LEVELS = 6
+
+
+@nb.njit(cache=True, inline="always")
+def _level(u: int, v: int) -> int:
+    lvl = 0
+    while lvl < FAST_LEVELS and (u >> lvl) & 1 == 0 and (v >> lvl) & 1 == 0:
+        lvl += 1
+    return lvl
+
+
+@nb.njit(cache=True)
+def _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch, k0, dims):  # type: ignore[no-untyped-def]
+    """As `_trace_free`, but starting at distance ``t0`` along the ray (the DDA state is
+    initialised for the cell there, measured from the true origin)."""
+    lim = 2 * KEY_OFFSET
+    dx = np.float32(ex - ox)
+    dy = np.float32(ey - oy)
+    dz = np.float32(ez - oz)
+    n2 = np.float32(np.float32(np.float32(dx * dx) + np.float32(dy * dy)) + np.float32(dz * dz))
+    length = np.float32(math.sqrt(np.float64(n2)))
+    if length <= 0:
+        return
+    dx = np.float32(dx / length)
+    dy = np.float32(dy / length)
+    dz = np.float32(dz / length)
+    sx = np.float32(ox + np.float32(dx * np.float32(t0)))
+    sy = np.float32(oy + np.float32(dy * np.float32(t0)))
+    sz = np.float32(oz + np.float32(dz * np.float32(t0)))
+    k0x, k0y, k0z = _key(sx, res_factor), _key(sy, res_factor), _key(sz, res_factor)
+    kex, key_, kez = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
+    inside = (
+        0 <= k0x < lim and 0 <= k0y < lim and 0 <= k0z < lim
+        and 0 <= kex < lim and 0 <= key_ < lim and 0 <= kez < lim
+    )  # fmt: skip
+    if not inside or (k0x == kex and k0y == key_ and k0z == kez):
+        return
+    idx = _index(k0, dims, k0x, k0y, k0z)
+    idx_end = _index(k0, dims, kex, key_, kez)
+    if idx < 0 or idx_end < 0:
+        return
+    if scratch[idx] == 0:
+        scratch[idx] = 1
+    ax_, tx, ddx = _axis_init(k0x, ox, dx, resolution)
+    ay_, ty, ddy = _axis_init(k0y, oy, dy, resolution)
+    az_, tz, ddz = _axis_init(k0z, oz, dz, resolution)
+    # monotone axes: if the start cell is already past the end along an axis (rounding at
+    # the start point), the end cell is unreachable; the length test ends the walk then.
+    n_end = abs(kex - k0x) + abs(key_ - k0y) + abs(kez - k0z)
+    stx, sty, stz = ax_, ay_ * dims[0], az_ * dims[0] * dims[1]
+    fl = np.float64(length)
+    ax, ay, az = abs(dx), abs(dy), abs(dz)
+    if ax >= ay and ax >= az:
+        _walk(scratch, idx, idx_end, n_end, fl, tx, ddx, stx, 0, ty, ddy, sty, 1, tz, ddz, stz, 2)
+    elif ay >= az:
+        _walk(scratch, idx, idx_end, n_end, fl, ty, ddy, sty, 1, tx, ddx, stx, 0, tz, ddz, stz, 2)
+    else:
+        _walk(scratch, idx, idx_end, n_end, fl, tz, ddz, stz, 2, tx, ddx, stx, 0, ty, ddy, sty, 1)
+
+
+@nb.njit(cache=True, parallel=True)
+def mark_depth_fast(points, height, width, origin, max_range, resolution, focal, alpha,  # type: ignore[no-untyped-def]
+                    scratch, k0, dims):
+    """Fast-mode marking of an organised cloud (height * width rows, NaN = no return) from
+    one origin. See the comment above."""
+    res_factor = 1.0 / resolution
+    n = height * width
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    length = np.empty(n, dtype=np.float64)
+    hit = np.zeros(n, dtype=np.bool_)
+    for i in nb.prange(n):
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
+            length[i] = 0.0
+            continue
+        ex, ey, ez, is_hit = _clip_to_range(ox, oy, oz, px, py, pz, max_range)
+        hit[i] = is_hit
+        length[i] = math.sqrt((ex - ox) ** 2 + (ey - oy) ** 2 + (ez - oz) ** 2)
+    r0 = alpha * resolution * focal
+    for i in nb.prange(n):
+        if length[i] <= 0.0:
+            continue
+        v = i // width
+        u = i - v * width
+        lvl = _level(u, v)
+        t0 = 0.0
+        if lvl < FAST_LEVELS and 0 < u < width - 1 and 0 < v < height - 1:
+            step = 1 << (lvl + 1)
+            t0 = r0 / step
+            u0 = (u // step) * step
+            v0 = (v // step) * step
+            u1 = u0 + step
+            v1 = v0 + step
+            if u1 >= width or v1 >= height:
+                t0 = 0.0
+            else:
+                t0 = min(t0, length[v0 * width + u0], length[v0 * width + u1],
+                         length[v1 * width + u0], length[v1 * width + u1])
+            t0 = max(0.0, t0 - resolution)  # overlap one cell with the coarser rays
+        if t0 >= length[i]:
+            continue
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        ex, ey, ez, _ = _clip_to_range(ox, oy, oz, px, py, pz, max_range)
+        if t0 == 0.0:
+            _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims)
+        else:
+            _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch, k0,
+                             dims)
+    for i in range(n):
+        if hit[i]:
+            j = _index(
+                k0, dims, _key(points[i, 0], res_factor), _key(points[i, 1], res_factor),
+                _key(points[i, 2], res_factor),
+            )  # fmt: skip
+            if j >= 0:
+                scratch[j] = 2

@@ -47,17 +47,17 @@ from statistics import NormalDist
 import numba as nb
 import numpy as np
 import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
 from octodiff.common.camera import Intrinsics
 from octodiff.common.frames import (
     Transform,
     invert_transform,
-    make_transform,
     rpy_to_matrix,
     transform_from_xyz_rpy,
 )
 from octodiff.sim_feeds.scene import Scene, SceneRaycaster, object_colours
 from octodiff.sim_feeds.trajectory import Trajectory, transforms_from_matrices
-from pydantic import BaseModel, ConfigDict, Field
 
 FloatArray = npt.NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -160,6 +160,11 @@ def depth_edges(
     out: npt.NDArray[np.bool_] = _edge_kernel(za, float(abs_jump), float(rel_jump), int(width))
     return out
 
+
+# the 12 edges of a box whose 8 corners are indexed x * 4 + y * 2 + z (scene._CUBE_V order)
+_BOX_EDGES = np.array(
+    [(i, i | bit) for i in range(8) for bit in (1, 2, 4) if not i & bit], dtype=np.intp
+)
 
 # fast-math without the no-NaN / no-Inf assumptions: the kernels test for missed rays (inf)
 _FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
@@ -388,13 +393,53 @@ class DepthCamera:
         )
         return rays
 
+    def visible_dynamic(
+        self, world_from_camera: npt.ArrayLike, t: float
+    ) -> tuple[list[str], npt.NDArray[np.intp]]:
+        """Moving objects that may be in view at time ``t``, and the flat indices of the
+        pixels they may cover: per object, the image rectangle bounding the projection of its
+        box clipped to ``z >= 1 cm`` (exact for a convex box), widened for the lateral
+        jitter."""
+        ids, corners = self.raycaster.dynamic_boxes(t)
+        if not ids:
+            return [], np.empty(0, dtype=np.intp)
+        k = self.intrinsics
+        cam = invert_transform(np.asarray(world_from_camera, dtype=np.float64))
+        pc = corners @ cam[:3, :3].T + cam[:3, 3]  # (N, 8, 3) in the optical frame
+        z_near = 0.01
+        margin = 4.0  # px
+        mask = np.zeros((k.height, k.width), dtype=bool)
+        vis: list[str] = []
+        for oid, p in zip(ids, pc, strict=True):
+            z = p[:, 2]
+            a, b = _BOX_EDGES[:, 0], _BOX_EDGES[:, 1]
+            cross = (z[a] - z_near) * (z[b] - z_near) < 0
+            f = (z_near - z[a[cross]]) / (z[b[cross]] - z[a[cross]])
+            pts = np.concatenate(
+                [p[z >= z_near], p[a[cross]] + f[:, None] * (p[b[cross]] - p[a[cross]])]
+            )
+            if pts.shape[0] == 0:
+                continue
+            zz = np.maximum(pts[:, 2], z_near)
+            u = k.fx * pts[:, 0] / zz + k.cx
+            v = k.fy * pts[:, 1] / zz + k.cy
+            u0 = max(math.floor(float(u.min()) - margin), 0)
+            u1 = min(math.ceil(float(u.max()) + margin), k.width - 1)
+            v0 = max(math.floor(float(v.min()) - margin), 0)
+            v1 = min(math.ceil(float(v.max()) + margin), k.height - 1)
+            if u0 <= u1 and v0 <= v1:
+                vis.append(oid)
+                mask[v0 : v1 + 1, u0 : u1 + 1] = True
+        return vis, np.flatnonzero(mask)
+
     def render(self, world_from_camera: npt.ArrayLike, t: float = 0.0, frame: int = 0) -> Render:
         """Render at scene time ``t``. The noise is drawn from ``(noise.seed, frame)``, so a
         given frame number always gives the same image."""
         cfg = self.noise
         rng = np.random.default_rng([cfg.seed, int(frame)])
         rays = self.rays(world_from_camera, rng)
-        hits = self.raycaster.cast(rays, t)
+        vis, pix = self.visible_dynamic(world_from_camera, t)
+        hits = self.raycaster.cast(rays, t, vis, pix)
         z_true = np.ascontiguousarray(hits.t_hit, dtype=np.float32)
         shape = z_true.shape
         drop = np.zeros(shape, dtype=np.uint8)
@@ -612,7 +657,5 @@ __all__ = [
     "PoseErrorConfig",
     "Render",
     "depth_edges",
-    "invert_transform",
-    "make_transform",
     "render_sequence",
 ]

@@ -40,8 +40,9 @@ import numpy as np
 import numpy.typing as npt
 import open3d as o3d
 import yaml
-from octodiff.common.frames import invert_transform, rpy_to_matrix, transform_from_xyz_rpy
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from octodiff.common.frames import transform_from_xyz_rpy
 
 Vec3 = tuple[float, float, float]
 FloatArray = npt.NDArray[np.float64]
@@ -132,6 +133,16 @@ KIND_COLOURS: dict[ObjectKind, Vec3] = {
     ObjectKind.PERSON: (0.85, 0.35, 0.25),
     ObjectKind.ROBOT: (0.95, 0.60, 0.10),
     ObjectKind.OBSTACLE: (0.30, 0.65, 0.30),
+}
+
+
+#: Box colours per container type (plastic KLT-like colours), so types are told apart.
+REF_COLOURS: dict[str, Vec3] = {
+    "06432-594": (0.15, 0.40, 0.80),
+    "06432-396": (0.35, 0.60, 0.90),
+    "06422": (0.45, 0.47, 0.50),
+    "BNA20": (0.18, 0.18, 0.20),
+    "ANC20": (0.20, 0.60, 0.35),
 }
 
 
@@ -403,6 +414,9 @@ class RackSpec:
     box_gap: float = 0.004  # gap between queued boxes
 
 
+_HALF_PI = round(math.pi / 2, 9)
+
+
 def _f3(a: Iterable[float]) -> Vec3:
     x, y, z = (float(v) for v in a)
     return (x, y, z)
@@ -527,8 +541,10 @@ def make_rack(
                         id=f"{lid}/box-{nbox:02d}",
                         kind=ObjectKind.BOX,
                         size=c.size,
+                        # yaw 90 deg: the box's length (local x) runs along the lane (layer y)
                         pose=Pose(
-                            xyz=_round3((lx + jitter, ly, spec.board / 2 + c.size[2] / 2 + 1e-4))
+                            xyz=_round3((lx + jitter, ly, spec.board / 2 + c.size[2] / 2 + 1e-4)),
+                            rpy=(0.0, 0.0, _HALF_PI),
                         ),
                         parent=lid,
                         ref=c.name,
@@ -681,7 +697,7 @@ def supermarket(seed: int = 0) -> Scene:
             x = -island_len / 2 + spec.width / 2 + i * (spec.width + gap)
             y = side * (spec.depth / 2 + 0.05)
             yaw = 0.0 if side < 0 else math.pi
-            objs += make_rack(rng, f"rack-{k}", (x, y, 0.0), yaw, spec)
+            objs += make_rack(rng, f"rack-{k}", (x, y, 0.0), yaw, spec, min_boxes_per_lane=1)
     # pallets along both long walls, their long side along the wall
     k = 0
     names = list(PALLETS)
@@ -745,7 +761,7 @@ def supermarket(seed: int = 0) -> Scene:
                 id=f"person-{i}",
                 kind=ObjectKind.PERSON,
                 size=(0.30, 0.50, 1.75),
-                pose=Pose(xyz=wps[0].xyz, yaw=wps[0].yaw),
+                pose=Pose(xyz=wps[0].xyz, rpy=(0.0, 0.0, wps[0].yaw)),
                 path=ObjectPath(waypoints=wps + back, loop=True),
             )
         )
@@ -768,7 +784,7 @@ def supermarket(seed: int = 0) -> Scene:
             id="robot-2",
             kind=ObjectKind.ROBOT,
             size=(0.90, 0.60, 1.20),
-            pose=Pose(xyz=wps[0].xyz, yaw=wps[0].yaw),
+            pose=Pose(xyz=wps[0].xyz, rpy=(0.0, 0.0, wps[0].yaw)),
             path=ObjectPath(waypoints=wps, loop=True),
         )
     )
@@ -782,7 +798,8 @@ def supermarket(seed: int = 0) -> Scene:
                 kind=ObjectKind.OBSTACLE,
                 size=size,
                 pose=Pose(
-                    xyz=_round3((xy[0, 0], xy[0, 1], size[2] / 2)), yaw=round(float(hd[0]), 5)
+                    xyz=_round3((xy[0, 0], xy[0, 1], size[2] / 2)),
+                    rpy=(0.0, 0.0, round(float(hd[0]), 5)),
                 ),
             )
         )
@@ -898,8 +915,8 @@ def _o3d_scene(mesh: SceneMesh) -> tuple[o3d.t.geometry.RaycastingScene, int]:
     gid = -1
     if len(mesh.triangles):
         gid = sc.add_triangles(
-            o3d.core.Tensor(mesh.vertices.astype(np.float32)),
-            o3d.core.Tensor(mesh.triangles.astype(np.uint32)),
+            o3d.core.Tensor.from_numpy(np.ascontiguousarray(mesh.vertices, dtype=np.float32)),
+            o3d.core.Tensor.from_numpy(np.ascontiguousarray(mesh.triangles, dtype=np.uint32)),
         )
     return sc, int(gid)
 
@@ -935,7 +952,7 @@ class SceneRaycaster:
         static = [oid for oid in self.object_ids if oid not in dyn]
         self._static_mesh = scene_mesh(scene, 0.0, static)
         self._static, _ = _o3d_scene(self._static_mesh)
-        self._dyn_t: float | None = None
+        self._dyn_key: tuple[float, tuple[str, ...]] | None = None
         self._dyn_mesh: SceneMesh | None = None
         self._dyn_scene: o3d.t.geometry.RaycastingScene | None = None
 
@@ -950,36 +967,73 @@ class SceneRaycaster:
         sc, _ = _o3d_scene(mesh)
         return sc, mesh
 
-    def _dynamic_at(self, t: float) -> tuple[o3d.t.geometry.RaycastingScene | None, SceneMesh]:
-        if self._dyn_t != t or self._dyn_mesh is None:
-            self._dyn_mesh = scene_mesh(self.scene, t, self._dynamic)
+    def _dynamic_at(
+        self, t: float, ids: tuple[str, ...]
+    ) -> tuple[o3d.t.geometry.RaycastingScene | None, SceneMesh]:
+        key = (t, ids)
+        if self._dyn_key != key or self._dyn_mesh is None:
+            self._dyn_mesh = scene_mesh(self.scene, t, ids)
             self._dyn_scene = (
                 _o3d_scene(self._dyn_mesh)[0] if len(self._dyn_mesh.triangles) else None
             )
-            self._dyn_t = t
+            self._dyn_key = key
         return self._dyn_scene, self._dyn_mesh
 
-    def cast(self, rays: npt.NDArray[np.float32], t: float = 0.0) -> RayHits:
+    def dynamic_boxes(self, t: float) -> tuple[list[str], FloatArray]:
+        """Ids and world-frame corners ``(N, 8, 3)`` of the drawn moving objects at time
+        ``t`` (for view culling)."""
+        ids = [oid for oid in self._dynamic if self.scene.get(oid).shape != Shape.NONE]
+        if not ids:
+            return [], np.empty((0, 8, 3))
+        mats = self.scene.world_matrices(t)
+        out = np.empty((len(ids), 8, 3))
+        for n, oid in enumerate(ids):
+            m = mats[oid]
+            local = _CUBE_V * np.asarray(self.scene.get(oid).size)
+            out[n] = local @ m[:3, :3].T + m[:3, 3]
+        return ids, out
+
+    def cast(
+        self,
+        rays: npt.NDArray[np.float32],
+        t: float = 0.0,
+        dynamic_ids: Iterable[str] | None = None,
+        dynamic_rays: npt.NDArray[np.intp] | None = None,
+    ) -> RayHits:
         """Cast ``(..., 6)`` float32 rays ``[ox, oy, oz, dx, dy, dz]`` at time ``t``. ``t_hit``
-        is in units of the direction's length (as open3d)."""
+        is in units of the direction's length (as open3d). ``dynamic_ids`` limits the moving
+        objects considered (e.g. to those in view; default all) and ``dynamic_rays`` the flat
+        indices of the rays tested against them (default all)."""
         r = o3d.core.Tensor.from_numpy(np.ascontiguousarray(rays, dtype=np.float32))
         res = self._static.cast_rays(r)
         t_hit = res["t_hit"].numpy()
         normals = res["primitive_normals"].numpy()
         obj = _owner(self._static_mesh, res["primitive_ids"].numpy())
-        if self._dynamic:
-            dsc, dmesh = self._dynamic_at(t)
+        dyn = tuple(self._dynamic if dynamic_ids is None else dynamic_ids)
+        if dyn and (dynamic_rays is None or dynamic_rays.size > 0):
+            dsc, dmesh = self._dynamic_at(t, dyn)
             if dsc is not None:
-                res2 = dsc.cast_rays(r)
-                t2 = res2["t_hit"].numpy()
-                closer = t2 < t_hit
+                flat = rays.reshape(-1, 6)
+                if dynamic_rays is None or dynamic_rays.size == flat.shape[0]:
+                    sel = np.arange(flat.shape[0])
+                    res2 = dsc.cast_rays(r)
+                else:
+                    sel = dynamic_rays
+                    sub = o3d.core.Tensor.from_numpy(np.ascontiguousarray(flat[sel]))
+                    res2 = dsc.cast_rays(sub)
+                t2 = res2["t_hit"].numpy().reshape(-1)
+                t_flat = t_hit.reshape(-1)
+                closer = t2 < t_flat[sel]
                 if np.any(closer):
-                    obj2 = _owner(dmesh, res2["primitive_ids"].numpy())
-                    t_hit = np.where(closer, t2, t_hit)
-                    obj = np.where(closer, obj2, obj)
-                    normals = np.where(
-                        closer[..., None], res2["primitive_normals"].numpy(), normals
-                    )
+                    idx = sel[closer]
+                    t_hit = t_hit.copy()
+                    obj = obj.copy()
+                    normals = normals.copy()
+                    t_hit.reshape(-1)[idx] = t2[closer]
+                    prim2 = res2["primitive_ids"].numpy().reshape(-1)
+                    obj.reshape(-1)[idx] = _owner(dmesh, prim2[closer])
+                    nrm2 = res2["primitive_normals"].numpy().reshape(-1, 3)
+                    normals.reshape(-1, 3)[idx] = nrm2[closer]
         return RayHits(t_hit.astype(np.float32, copy=False), obj, normals, self.object_ids)
 
 
@@ -999,7 +1053,12 @@ def object_colours(scene: Scene) -> npt.NDArray[np.float32]:
         if o.colour is not None:
             out[i] = o.colour
             continue
-        base = np.array(KIND_COLOURS[o.kind], dtype=np.float64)
+        base = np.array(
+            REF_COLOURS.get(o.ref or "", KIND_COLOURS[o.kind])
+            if o.kind == ObjectKind.BOX
+            else KIND_COLOURS[o.kind],
+            dtype=np.float64,
+        )
         h = (sum(ord(ch) * (k + 1) for k, ch in enumerate(o.id)) % 1000) / 1000.0
         out[i] = np.clip(base * (0.85 + 0.3 * h), 0.0, 1.0)
     return out
@@ -1021,14 +1080,12 @@ __all__ = [
     "Shape",
     "Waypoint",
     "build_raycasting_scene",
-    "invert_transform",
     "lab_rack",
     "loop_length",
     "loop_pose",
     "make_rack",
     "object_colours",
     "object_mesh",
-    "rpy_to_matrix",
     "scene_mesh",
     "supermarket",
 ]

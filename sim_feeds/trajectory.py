@@ -22,6 +22,8 @@ from typing import ClassVar
 
 import numpy as np
 import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
 from octodiff.common.frames import (
     Transform,
     invert_transform,
@@ -30,7 +32,6 @@ from octodiff.common.frames import (
     transform_from_xyz_rpy,
 )
 from octodiff.sim_feeds.scene import Scene, loop_length, loop_pose
-from pydantic import BaseModel, ConfigDict, Field
 
 FloatArray = npt.NDArray[np.float64]
 Vec3 = tuple[float, float, float]
@@ -90,7 +91,7 @@ class Trajectory(BaseModel, ABC):
         self, fps: float = 30.0, duration: float | None = None, start: float = 0.0
     ) -> FloatArray:
         d = self.duration if duration is None else duration
-        n = int(math.floor(d * fps + 1e-9))
+        n = int(math.ceil(d * fps - 1e-9))  # stamps start + i / fps < start + d
         return start + np.arange(n, dtype=np.float64) / fps
 
     def camera_poses(self, t: npt.ArrayLike) -> FloatArray:
@@ -248,17 +249,20 @@ class LoopDrive(Trajectory):
     tilt_deg: float = 15.0
 
     @classmethod
-    def from_scene(cls, scene: Scene, laps: float = 1.0, **kw: object) -> LoopDrive:
+    def from_scene(
+        cls, scene: Scene, laps: float = 1.0, speed: float = 0.6, **kw: object
+    ) -> LoopDrive:
+        """Drive the loop aisle of ``scene.meta["loop"]`` for ``laps`` laps at ``speed``."""
         loop = scene.meta.get("loop")
         if loop is None:
             raise ValueError(f"scene {scene.name!r} has no loop aisle in meta")
         half = loop["half_extents"]
         r = float(loop["corner_radius"])
-        speed = float(kw.get("speed", 0.6))  # type: ignore[arg-type]
         args: dict[str, object] = {
             "centre": tuple(loop["centre"]),
             "half_extents": tuple(half),
             "corner_radius": r,
+            "speed": speed,
             "duration": laps * loop_length(half, r) / speed,
         }
         args.update(kw)

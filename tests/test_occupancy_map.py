@@ -223,3 +223,59 @@ def test_bad_input_is_refused_or_counted() -> None:
     with pytest.raises(ValueError):
         m.insert_point_cloud(np.zeros((3, 4)), [0, 0, 0])
     assert leaf_dict(m.leaves()) == before  # a refused scan leaves the map as it was
+
+
+def _rack_frames(n: int):  # type: ignore[no-untyped-def]
+    from octodiff.sim_feeds.camera import render_sequence
+    from octodiff.sim_feeds.scene import lab_rack
+    from octodiff.sim_feeds.trajectory import ArmSweep
+
+    frames = []
+    for f in render_sequence(lab_rack(0), ArmSweep(), fps=n / 90.0):
+        frames.append((f.depth, f.intrinsics, f.believed_pose))
+        if len(frames) == n:
+            break
+    return frames
+
+
+def test_fast_depth_mode_agrees_with_exact_mode() -> None:
+    """The fast mode skips only rays whose cells coarser pixels already cross: on noisy
+    rack frames its map has the same state in >= 99.9 % of the known volume, and the same
+    occupied cells."""
+    frames = _rack_frames(3)
+    exact, fast = OccupancyMap(0.05), OccupancyMap(0.05)
+    for depth, intr, pose in frames:
+        exact.insert_depth_image(depth, intr, pose, 1000.0, 4.0)
+        stats = fast.insert_depth_image(depth, intr, pose, 1000.0, 4.0, fast=True)
+        assert stats.points == intr.width * intr.height
+    ag = state_agreement(fast.leaves(), exact.leaves())
+    assert ag.fraction >= 0.999
+    assert ag.union_cells > 20_000
+    e, f = exact.leaves(), fast.leaves()
+    occ_e = {tuple(k) for k in e.keys[e.log_odds >= 0].tolist()}
+    occ_f = {tuple(k) for k in f.keys[f.log_odds >= 0].tolist()}
+    assert occ_e == occ_f
+
+
+def test_fast_mode_traces_less_but_covers_depth_edges() -> None:
+    """A near box in front of a far wall: the fast mode must still clear the space behind
+    the box's silhouette edge that only the full-resolution rays reach."""
+    intr = Intrinsics.kinect_vga()
+    depth = np.full((intr.height, intr.width), 3000, dtype=np.uint16)
+    depth[200:280, 300:340] = 800  # a small near object: coarse rays stop early there
+    depth[0:5, :] = 0
+    exact, fast = OccupancyMap(0.02), OccupancyMap(0.02)
+    exact.insert_depth_image(depth, intr, np.eye(4), 1000.0, 4.0)
+    fast.insert_depth_image(depth, intr, np.eye(4), 1000.0, 4.0, fast=True)
+    ag = state_agreement(fast.leaves(), exact.leaves())
+    assert ag.fraction >= 0.999
+    behind = [[0.0, 0.0, 1.5], [0.05, 0.05, 2.5]]  # behind the near object, in the wall's view
+    assert exact.query(behind).state.tolist() == fast.query(behind).state.tolist()
+
+
+def test_organized_cloud_input_is_checked() -> None:
+    m = OccupancyMap(0.05)
+    with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
+        m.insert_organized_cloud(np.zeros((10, 3)), [0, 0, 0])
+    with pytest.raises(ValueError, match="alpha"):
+        m.insert_organized_cloud(np.ones((4, 4, 3)), [0, 0, 0], focal=500.0, alpha=2.0)
