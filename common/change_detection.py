@@ -1,0 +1,639 @@
+"""Spatial change detection: map vs map (mode 1) and regions vs map (mode 2).
+
+Both modes produce `InconsistentCells` (boxes with a kind, a confidence and, in mode 2, a
+region), which `cluster_changes` groups into `ChangeReport` clusters; `detect_changes` does both
+steps. Thresholds are in `ComparisonParams`.
+
+**Occupation ratio, weighted by volume.** The seed counted *leaves*: occupied leaves / known
+leaves. An octree prunes uniform space, so the same scene gives one big free leaf or 8**k small
+ones depending on its surroundings, and a leaf count makes the ratio depend on how the tree
+happened to prune (one pruned free leaf next to 7 occupied cells counts 7/8 occupied although
+it is mostly free space). Here every ratio is occupied known *volume* / known *volume*, which is
+the same for a pruned leaf and its cells.
+
+**Mode 1, at the finest common level.** Two octrees at one resolution nest: wherever two leaves
+overlap, one contains the other, and the finest level both share is the single cell. The
+decision is therefore made per finest cell, never per leaf, so a pruned leaf gives exactly the
+answer of its 8**k cells, in both maps and both directions:
+
+- *exceeding*: a target-occupied cell whose model counterpart is known, with the model's
+  occupation ratio over the cell's neighbourhood (``ratio_window`` cells each way, 0: the cell
+  itself) ``< exceeding_ratio``;
+- *missing*: the same with the roles swapped (model-occupied cell, target ratio
+  ``< missing_ratio``): missing objects are found as well as new ones, unlike PCL's change
+  detector the seed first used;
+- unknown on either side (the counterpart cell never observed) is inconclusive and ignored.
+
+With ``ratio_window = 0`` the ratio of one cell is 0 or 1, which is the seed's test at the
+finest level; a window gives the threshold something to weigh, e.g. tolerance of a one-cell
+shift. The work is vectorised over the *search region* only: the leaves of both maps that
+intersect it are rasterised into dense tiles (compiled code, at most ``TILE_CELLS`` cells each)
+and compared in one pass.
+
+**Mode 2.** For every region, the target's known volume whose cell centres lie in the box
+(optionally yawed about z) gives the ratio. A ``free`` region with ratio ``> exceeding_ratio``
+reports its occupied cells (exceeding, with the region id); an ``occupied`` region with ratio
+``< missing_ratio`` reports the region box itself (missing).
+
+**Confidence** (0..1). The certainty of a cell with log-odds ``L`` is
+``q(L) = |2 P - 1| = tanh(|L| / 2)`` (0 at P = 0.5, 1 when certain). Per inconsistent cell:
+
+- mode 1: ``q(cell) * mean q(other map's known cells in the window) * (1 - ratio)``, i.e. how
+  sure both maps are, times how strongly the other map disagrees;
+- mode 2 exceeding: ``q(occupied cell)`` (the region's expectation is given, not measured);
+- mode 2 missing: ``mean q(known free cells) * (1 - ratio) * coverage``, coverage = known
+  volume / region volume (a region seen only in part is less surely empty).
+
+A cluster's confidence is the volume-weighted mean of its cells'. A `.bt` file keeps only the
+clamping values (q = 0.94 occupied, 0.76 free); `.ot` files and live maps keep the evidence.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+
+import numba as nb
+import numpy as np
+import numpy.typing as npt
+
+from octodiff.common.change_report import (
+    ChangeKind,
+    ChangeReport,
+    ComparisonParams,
+    ComparisonResult,
+)
+from octodiff.common.clustering import cluster_cells
+from octodiff.common.leaves import LeafSet
+from octodiff.common.occupancy_map import OccupancyMap
+from octodiff.common.octree_keys import KEY_OFFSET, MAX_KEY, TREE_DEPTH
+from octodiff.common.regions import RegionId, RegionModel, SearchRegion
+from octodiff.common.sensor_model import logodds
+
+__all__ = [
+    "TILE_CELLS",
+    "InconsistentCells",
+    "MapLike",
+    "cluster_changes",
+    "compare_maps",
+    "compare_regions",
+    "detect_changes",
+]
+
+MapLike = OccupancyMap | LeafSet
+F64 = npt.NDArray[np.float64]
+F32 = npt.NDArray[np.float32]
+I64 = npt.NDArray[np.int64]
+
+# Largest dense tile (cells) compared at once; a larger search region is split into tiles.
+TILE_CELLS = 1 << 22
+
+EXCEEDING = 0
+MISSING = 1
+
+
+@dataclass(frozen=True)
+class InconsistentCells:
+    """Inconsistent cells, as flat arrays (N entries). In mode 1 and for mode-2 exceeding
+    every entry is one finest map cell; a mode-2 missing entry is a whole region box."""
+
+    resolution: float
+    box_min: F64  # (N, 3) metres
+    box_max: F64  # (N, 3)
+    kind: npt.NDArray[np.int8]  # 0 exceeding, 1 missing
+    confidence: F32  # (N,) 0..1
+    ratio: F32  # (N,) the occupation ratio the verdict used
+    region: npt.NDArray[np.int32]  # (N,) index into region_ids, -1: none (mode 1)
+    volume: F64  # (N,) m^3 (a yawed region's own volume, not its bounds')
+    cells: I64  # (N,) finest cells each entry stands for (mode-2 missing: known cells)
+    region_ids: tuple[RegionId, ...] = ()
+
+    def __len__(self) -> int:
+        return int(self.kind.shape[0])
+
+    def centers(self) -> F64:
+        return np.asarray(0.5 * (self.box_min + self.box_max))
+
+    def select(self, mask: npt.NDArray[np.bool_]) -> InconsistentCells:
+        return InconsistentCells(
+            self.resolution, self.box_min[mask], self.box_max[mask], self.kind[mask],
+            self.confidence[mask], self.ratio[mask], self.region[mask], self.volume[mask],
+            self.cells[mask], self.region_ids,
+        )  # fmt: skip
+
+    def of_kind(self, kind: ChangeKind) -> InconsistentCells:
+        return self.select(self.kind == kind.code)
+
+    @staticmethod
+    def empty(resolution: float, region_ids: tuple[RegionId, ...] = ()) -> InconsistentCells:
+        z3 = np.zeros((0, 3))
+        return InconsistentCells(
+            resolution, z3, z3.copy(), np.zeros(0, np.int8), np.zeros(0, np.float32),
+            np.zeros(0, np.float32), np.zeros(0, np.int32), np.zeros(0), np.zeros(0, np.int64),
+            region_ids,
+        )  # fmt: skip
+
+    @staticmethod
+    def concat(parts: list[InconsistentCells]) -> InconsistentCells:
+        if len(parts) == 1:
+            return parts[0]
+        p0 = parts[0]
+        return InconsistentCells(
+            p0.resolution,
+            np.concatenate([p.box_min for p in parts]),
+            np.concatenate([p.box_max for p in parts]),
+            np.concatenate([p.kind for p in parts]),
+            np.concatenate([p.confidence for p in parts]),
+            np.concatenate([p.ratio for p in parts]),
+            np.concatenate([p.region for p in parts]),
+            np.concatenate([p.volume for p in parts]),
+            np.concatenate([p.cells for p in parts]),
+            p0.region_ids,
+        )
+
+
+# ---------------------------------------------------------------------- compiled kernels
+@nb.njit(cache=True)
+def _rasterize(
+    keys: np.ndarray, depth: np.ndarray, state: np.ndarray, q: np.ndarray, k0: np.ndarray,
+    grid_s: np.ndarray, grid_q: np.ndarray,
+) -> None:  # fmt: skip
+    """Paint each leaf's state (1 free, 2 occupied) and certainty into the grids whose cell
+    [0, 0, 0] is key ``k0``."""
+    nx, ny, nz = grid_s.shape
+    for i in range(keys.shape[0]):
+        size = 1 << (16 - int(depth[i]))
+        x0 = max(int(keys[i, 0]) - k0[0], 0)
+        x1 = min(int(keys[i, 0]) + size - k0[0], nx)
+        y0 = max(int(keys[i, 1]) - k0[1], 0)
+        y1 = min(int(keys[i, 1]) + size - k0[1], ny)
+        z0 = max(int(keys[i, 2]) - k0[2], 0)
+        z1 = min(int(keys[i, 2]) + size - k0[2], nz)
+        if x0 >= x1 or y0 >= y1 or z0 >= z1:
+            continue
+        st = state[i]
+        qq = q[i]
+        for x in range(x0, x1):
+            for y in range(y0, y1):
+                for z in range(z0, z1):
+                    grid_s[x, y, z] = st
+                    grid_q[x, y, z] = qq
+
+
+@nb.njit(cache=True)
+def _box_sum(a: np.ndarray, w: int) -> np.ndarray:
+    """Sum of ``a`` over the (2w+1)^3 neighbourhood of every cell (clipped at the edges)."""
+    out = a.copy()
+    nx, ny, nz = a.shape
+    buf = np.empty(max(nx, max(ny, nz)) + 1)
+    for axis in range(3):
+        src = out.copy()
+        n = (nx, ny, nz)[axis]
+        for u in range((ny if axis == 0 else nx)):
+            for v in range((ny if axis == 2 else nz)):
+                buf[0] = 0.0
+                for t in range(n):
+                    if axis == 0:
+                        buf[t + 1] = buf[t] + src[t, u, v]
+                    elif axis == 1:
+                        buf[t + 1] = buf[t] + src[u, t, v]
+                    else:
+                        buf[t + 1] = buf[t] + src[u, v, t]
+                for t in range(n):
+                    s = buf[min(t + w + 1, n)] - buf[max(t - w, 0)]
+                    if axis == 0:
+                        out[t, u, v] = s
+                    elif axis == 1:
+                        out[u, t, v] = s
+                    else:
+                        out[u, v, t] = s
+    return out
+
+
+@nb.njit(cache=True)
+def _diff(
+    src_s: np.ndarray, src_q: np.ndarray, oth_s: np.ndarray, oth_q: np.ndarray,
+    win_known: np.ndarray, win_occ: np.ndarray, win_q: np.ndarray, windowed: bool,
+    lo: np.ndarray, hi: np.ndarray, thr: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    """Cells in [lo, hi) (grid indices) occupied in ``src`` whose counterpart in ``oth`` is
+    known and whose occupation ratio in ``oth`` is < thr: (indices (n, 3), confidence,
+    ratio)."""
+    n = 0
+    for pass_ in range(2):
+        if pass_ == 1:
+            idx = np.empty((n, 3), dtype=np.int64)
+            conf = np.empty(n, dtype=np.float32)
+            ratio = np.empty(n, dtype=np.float32)
+            n = 0
+        for x in range(lo[0], hi[0]):
+            for y in range(lo[1], hi[1]):
+                for z in range(lo[2], hi[2]):
+                    if src_s[x, y, z] != 2 or oth_s[x, y, z] == 0:
+                        continue
+                    if windowed:
+                        k = win_known[x, y, z]
+                        r = win_occ[x, y, z] / k
+                        qo = win_q[x, y, z] / k
+                    else:
+                        r = 1.0 if oth_s[x, y, z] == 2 else 0.0
+                        qo = oth_q[x, y, z]
+                    if r < thr:
+                        if pass_ == 1:
+                            idx[n, 0] = x
+                            idx[n, 1] = y
+                            idx[n, 2] = z
+                            conf[n] = src_q[x, y, z] * qo * (1.0 - r)
+                            ratio[n] = r
+                        n += 1
+    return idx, conf, ratio
+
+
+@nb.njit(cache=True)
+def _region_scan(
+    keys: np.ndarray, depth: np.ndarray, occ: np.ndarray, q: np.ndarray,
+    rkmin: np.ndarray, rkmax: np.ndarray, center: np.ndarray, half: np.ndarray,
+    cos_y: np.ndarray, sin_y: np.ndarray, aligned: np.ndarray, emit: np.ndarray,
+    res: float, stats: np.ndarray, counting: bool, out_keys: np.ndarray, out_q: np.ndarray,
+    out_region: np.ndarray,
+) -> int:  # fmt: skip
+    """For every region r: the target's known cells whose centres lie in the region (and in
+    its key range ``rkmin..rkmax``, which already holds the search region). ``counting``:
+    fill stats[r] = (known, occupied, sum q of free, sum q of occupied) and return the number
+    of occupied cells of the regions with ``emit``; else write those cells to ``out_*``."""
+    n_out = 0
+    for r in range(rkmin.shape[0]):
+        if not counting and not emit[r]:
+            continue
+        for i in range(keys.shape[0]):
+            if not counting and not occ[i]:
+                continue
+            size = 1 << (16 - int(depth[i]))
+            x0 = max(int(keys[i, 0]), rkmin[r, 0])
+            x1 = min(int(keys[i, 0]) + size - 1, rkmax[r, 0])
+            y0 = max(int(keys[i, 1]), rkmin[r, 1])
+            y1 = min(int(keys[i, 1]) + size - 1, rkmax[r, 1])
+            z0 = max(int(keys[i, 2]), rkmin[r, 2])
+            z1 = min(int(keys[i, 2]) + size - 1, rkmax[r, 2])
+            if x0 > x1 or y0 > y1 or z0 > z1:
+                continue
+            if aligned[r] and counting:
+                m = (x1 - x0 + 1) * (y1 - y0 + 1) * (z1 - z0 + 1)
+                stats[r, 0] += m
+                if occ[i]:
+                    stats[r, 1] += m
+                    stats[r, 3] += m * q[i]
+                    if emit[r]:
+                        n_out += m
+                else:
+                    stats[r, 2] += m * q[i]
+                continue
+            for x in range(x0, x1 + 1):
+                for y in range(y0, y1 + 1):
+                    if not aligned[r]:
+                        dx = (x - KEY_OFFSET + 0.5) * res - center[r, 0]
+                        dy = (y - KEY_OFFSET + 0.5) * res - center[r, 1]
+                        lx = cos_y[r] * dx + sin_y[r] * dy
+                        ly = -sin_y[r] * dx + cos_y[r] * dy
+                        if abs(lx) > half[r, 0] or abs(ly) > half[r, 1]:
+                            continue
+                    for z in range(z0, z1 + 1):
+                        if counting:
+                            stats[r, 0] += 1
+                            if occ[i]:
+                                stats[r, 1] += 1
+                                stats[r, 3] += q[i]
+                                if emit[r]:
+                                    n_out += 1
+                            else:
+                                stats[r, 2] += q[i]
+                        else:
+                            out_keys[n_out, 0] = x
+                            out_keys[n_out, 1] = y
+                            out_keys[n_out, 2] = z
+                            out_q[n_out] = q[i]
+                            out_region[n_out] = r
+                            n_out += 1
+    return n_out
+
+
+# ---------------------------------------------------------------------- helpers
+def _certainty(log_odds: npt.NDArray[np.float32]) -> F32:
+    """q(L) = |2 P(L) - 1| = tanh(|L| / 2)."""
+    return np.tanh(0.5 * np.abs(log_odds.astype(np.float64))).astype(np.float32)
+
+
+def _resolution(m: MapLike) -> float:
+    return float(m.resolution)
+
+
+def _common_resolution(model: MapLike, target: MapLike) -> float:
+    rm, rt = _resolution(model), _resolution(target)
+    if not math.isclose(rm, rt, rel_tol=1e-9, abs_tol=0.0):
+        raise ValueError(f"resolutions differ: model {rm:g} m, target {rt:g} m")
+    return rt
+
+
+def _threshold(m: MapLike, params: ComparisonParams) -> float:
+    if isinstance(m, OccupancyMap):
+        return float(m.sensor_model.lo_threshold)
+    return float(logodds(params.occupancy_threshold))
+
+
+def _region_keys(region: SearchRegion, res: float) -> tuple[I64, I64]:
+    """Key range of the cells whose centres lie in the box (may be empty: kmin > kmax)."""
+    lo, hi = region.arrays()
+    with np.errstate(over="ignore", invalid="ignore"):
+        kmin = np.ceil(lo / res - 0.5) + KEY_OFFSET
+        kmax = np.floor(hi / res - 0.5) + KEY_OFFSET
+    kmin = np.clip(kmin, 0, MAX_KEY + 1).astype(np.int64)
+    kmax = np.clip(kmax, -1, MAX_KEY).astype(np.int64)
+    return kmin, kmax
+
+
+def _check_region(region: SearchRegion, res: float) -> tuple[I64, I64]:
+    kmin, kmax = _region_keys(region, res)
+    if np.any(kmin > kmax):
+        raise ValueError(
+            f"empty search region: {region.as_list()} holds no cell centre at resolution "
+            f"{res:g} m"
+        )
+    return kmin, kmax
+
+
+def _leaf_key_bounds(leaves: LeafSet) -> tuple[I64, I64] | None:
+    if len(leaves) == 0:
+        return None
+    k = leaves.keys.astype(np.int64)
+    size = np.left_shift(1, TREE_DEPTH - leaves.depth.astype(np.int64))
+    return k.min(axis=0), (k + size[:, None] - 1).max(axis=0)
+
+
+def _leaves_in(m: MapLike, kmin: I64 | None = None, kmax: I64 | None = None) -> LeafSet:
+    """The known leaves of ``m`` intersecting the key box [kmin, kmax] (all if None)."""
+    if kmin is None or kmax is None:
+        return m.leaves() if isinstance(m, OccupancyMap) else m
+    kmin = np.clip(kmin, 0, MAX_KEY)
+    kmax = np.clip(kmax, 0, MAX_KEY)
+    res = _resolution(m)
+    if isinstance(m, OccupancyMap):
+        return m.leaves((kmin - KEY_OFFSET + 0.5) * res, (kmax - KEY_OFFSET + 0.5) * res)
+    if len(m) == 0:
+        return m
+    k = m.keys.astype(np.int64)
+    size = np.left_shift(1, TREE_DEPTH - m.depth.astype(np.int64))[:, None]
+    keep = ((k <= kmax) & (k + size - 1 >= kmin)).all(axis=1)
+    return LeafSet(m.resolution, m.keys[keep], m.depth[keep], m.log_odds[keep])
+
+
+def _tiles(kmin: I64, kmax: I64, max_cells: int) -> list[tuple[I64, I64]]:
+    dims = kmax - kmin + 1
+    parts = np.ones(3, dtype=np.int64)
+    while int(np.prod(-(-dims // parts))) > max_cells:
+        parts[int(np.argmax(-(-dims // parts)))] *= 2
+    step = -(-dims // parts)
+    out = []
+    for ix in range(int(parts[0])):
+        for iy in range(int(parts[1])):
+            for iz in range(int(parts[2])):
+                lo = kmin + step * np.array([ix, iy, iz])
+                hi = np.minimum(lo + step - 1, kmax)
+                if np.all(lo <= hi):
+                    out.append((lo, hi))
+    return out
+
+
+def _grid(leaves: LeafSet, thr: float, k0: I64, dims: I64) -> tuple[np.ndarray, np.ndarray]:
+    gs = np.zeros(tuple(int(d) for d in dims), dtype=np.int8)
+    gq = np.zeros(tuple(int(d) for d in dims), dtype=np.float32)
+    if len(leaves):
+        state = np.where(leaves.log_odds >= thr, 2, 1).astype(np.int8)
+        _rasterize(
+            np.ascontiguousarray(leaves.keys), np.ascontiguousarray(leaves.depth), state,
+            _certainty(leaves.log_odds), k0.astype(np.int64), gs, gq,
+        )  # fmt: skip
+    return gs, gq
+
+
+def _window(gs: np.ndarray, gq: np.ndarray, w: int) -> tuple[np.ndarray, ...]:
+    known = (gs > 0).astype(np.float32)
+    return (
+        _box_sum(known, w),
+        _box_sum((gs == 2).astype(np.float32), w),
+        _box_sum(gq * known, w),
+    )
+
+
+_DUMMY3 = np.zeros((1, 1, 1), dtype=np.float32)
+
+
+# ---------------------------------------------------------------------- mode 1
+def compare_maps(
+    model: MapLike, target: MapLike, params: ComparisonParams | None = None
+) -> InconsistentCells:
+    """Mode 1: the inconsistent finest cells between a model map and a target map, both
+    directions (exceeding: occupied in the target, free in the model; missing: the reverse).
+
+    Raises ValueError if the resolutions differ or the search region holds no cell."""
+    p = params or ComparisonParams()
+    res = _common_resolution(model, target)
+    w = p.ratio_window
+    if p.search_region is not None:
+        kmin, kmax = _check_region(p.search_region, res)
+        mleaves = _leaves_in(model, kmin - w, kmax + w)
+        tleaves = _leaves_in(target, kmin - w, kmax + w)
+    else:  # the overlap of what both maps know
+        mleaves, tleaves = _leaves_in(model), _leaves_in(target)
+        mb, tb = _leaf_key_bounds(mleaves), _leaf_key_bounds(tleaves)
+        if mb is None or tb is None:
+            return InconsistentCells.empty(res)
+        kmin, kmax = np.maximum(mb[0], tb[0]), np.minimum(mb[1], tb[1])
+        if np.any(kmin > kmax):
+            return InconsistentCells.empty(res)
+    if len(mleaves) == 0 or len(tleaves) == 0:
+        return InconsistentCells.empty(res)
+    mthr, tthr = _threshold(model, p), _threshold(target, p)
+    ex_thr, mi_thr = p.exceeding_ratio_for("map"), p.missing_ratio_for("map")
+    tiles = _tiles(kmin, kmax, TILE_CELLS)
+    parts: list[InconsistentCells] = []
+    for lo, hi in tiles:
+        g0, g1 = lo - w, hi + w
+        if len(tiles) > 1:
+            ml, tl = _leaves_in(mleaves, g0, g1), _leaves_in(tleaves, g0, g1)
+        else:
+            ml, tl = mleaves, tleaves
+        if len(ml) == 0 or len(tl) == 0:
+            continue
+        dims = g1 - g0 + 1
+        ms, mq = _grid(ml, mthr, g0, dims)
+        ts, tq = _grid(tl, tthr, g0, dims)
+        ilo = np.full(3, w, dtype=np.int64)
+        ihi = ilo + (hi - lo + 1)
+        if w > 0:
+            mk, mo, mqs = _window(ms, mq, w)
+            tk, to, tqs = _window(ts, tq, w)
+        else:
+            mk = mo = mqs = tk = to = tqs = _DUMMY3
+        for kind, args, thr in (
+            (EXCEEDING, (ts, tq, ms, mq, mk, mo, mqs), ex_thr),
+            (MISSING, (ms, mq, ts, tq, tk, to, tqs), mi_thr),
+        ):
+            idx, conf, ratio = _diff(*args, w > 0, ilo, ihi, float(thr))
+            if idx.shape[0] == 0:
+                continue
+            bmin = (idx + (g0 - KEY_OFFSET)).astype(np.float64) * res
+            n = idx.shape[0]
+            parts.append(InconsistentCells(
+                res, bmin, bmin + res, np.full(n, kind, np.int8),
+                np.clip(conf, 0.0, 1.0).astype(np.float32), ratio,
+                np.full(n, -1, np.int32), np.full(n, res**3), np.ones(n, np.int64),
+            ))  # fmt: skip
+    if not parts:
+        return InconsistentCells.empty(res)
+    return InconsistentCells.concat(parts)
+
+
+# ---------------------------------------------------------------------- mode 2
+def compare_regions(
+    regions: RegionModel, target: MapLike, params: ComparisonParams | None = None
+) -> InconsistentCells:
+    """Mode 2: regions expected free or occupied vs a target map.
+
+    A free region whose target occupation ratio is > exceeding_ratio gives its occupied cells
+    (exceeding); an occupied region with ratio < missing_ratio gives its box (missing). Only
+    cells whose centres lie in the region (and the search region: ``params.search_region``,
+    else the model's) count. A region with no known cell is inconclusive."""
+    p = params or ComparisonParams()
+    res = _resolution(target)
+    snapshot = list(regions.regions)  # the model may be edited while we run
+    arr = regions.arrays(snapshot)
+    nreg = len(snapshot)
+    if nreg == 0:
+        return InconsistentCells.empty(res, arr.ids)
+    search = p.search_region if p.search_region is not None else regions.search_region
+    skmin = np.zeros(3, dtype=np.int64)
+    skmax = np.full(3, MAX_KEY, dtype=np.int64)
+    if search is not None:
+        skmin, skmax = _check_region(search, res)
+    rkmin = np.empty((nreg, 3), dtype=np.int64)
+    rkmax = np.empty((nreg, 3), dtype=np.int64)
+    for r in range(nreg):  # per region, not per leaf
+        a, b = _region_keys(SearchRegion.model_construct(
+            min=tuple(arr.aabb_min[r]), max=tuple(arr.aabb_max[r])), res)  # fmt: skip
+        rkmin[r], rkmax[r] = np.maximum(a, skmin), np.minimum(b, skmax)
+    live = (rkmin <= rkmax).all(axis=1)
+    if not live.any():
+        return InconsistentCells.empty(res, arr.ids)
+    leaves = _leaves_in(target, rkmin[live].min(axis=0), rkmax[live].max(axis=0))
+    thr = _threshold(target, p)
+    occ = leaves.log_odds >= thr
+    q = _certainty(leaves.log_odds)
+    keys = np.ascontiguousarray(leaves.keys)
+    depth = np.ascontiguousarray(leaves.depth)
+    aligned = np.isclose(np.mod(arr.yaw, 2 * np.pi), 0.0) | np.isclose(
+        np.mod(arr.yaw, 2 * np.pi), 2 * np.pi
+    )
+    emit = ~arr.occupied & live
+    rkmax_live = np.where(live[:, None], rkmax, rkmin - 1)
+    stats = np.zeros((nreg, 4))
+    no_k = np.zeros((0, 3), dtype=np.int64)
+    no_f = np.zeros(0, dtype=np.float32)
+    no_i = np.zeros(0, dtype=np.int64)
+    cos_y, sin_y = np.cos(arr.yaw), np.sin(arr.yaw)
+    _region_scan(keys, depth, occ, q, rkmin, rkmax_live, arr.center, arr.half, cos_y, sin_y,
+                 aligned, emit, res, stats, True, no_k, no_f, no_i)  # fmt: skip
+    known, nocc = stats[:, 0], stats[:, 1]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(known > 0, nocc / np.maximum(known, 1), np.nan)
+        coverage = np.minimum(known * res**3 / arr.volume, 1.0)
+        qfree = np.where(known > nocc, stats[:, 2] / np.maximum(known - nocc, 1), 0.0)
+    conclusive = live & (known > 0) & (coverage >= p.min_known_fraction)
+    exceed = conclusive & ~arr.occupied & (ratio > p.exceeding_ratio_for("regions"))
+    missing = conclusive & arr.occupied & (ratio < p.missing_ratio_for("regions"))
+    parts: list[InconsistentCells] = []
+    if exceed.any():
+        n_out = int(nocc[exceed].sum())
+        out_k = np.empty((n_out, 3), dtype=np.int64)
+        out_q = np.empty(n_out, dtype=np.float32)
+        out_r = np.empty(n_out, dtype=np.int64)
+        _region_scan(keys, depth, occ, q, rkmin, rkmax_live, arr.center, arr.half, cos_y,
+                     sin_y, aligned, exceed, res, stats, False, out_k, out_q, out_r)  # fmt: skip
+        bmin = (out_k - KEY_OFFSET).astype(np.float64) * res
+        parts.append(InconsistentCells(
+            res, bmin, bmin + res, np.zeros(n_out, np.int8), out_q,
+            ratio[out_r].astype(np.float32), out_r.astype(np.int32), np.full(n_out, res**3),
+            np.ones(n_out, np.int64), arr.ids,
+        ))  # fmt: skip
+    if missing.any():
+        mi = np.flatnonzero(missing)
+        conf = np.clip(qfree[mi] * (1.0 - ratio[mi]) * coverage[mi], 0.0, 1.0)
+        parts.append(InconsistentCells(
+            res, arr.aabb_min[mi], arr.aabb_max[mi], np.ones(mi.size, np.int8),
+            conf.astype(np.float32), ratio[mi].astype(np.float32), mi.astype(np.int32),
+            arr.volume[mi], known[mi].astype(np.int64), arr.ids,
+        ))  # fmt: skip
+    if not parts:
+        return InconsistentCells.empty(res, arr.ids)
+    return InconsistentCells.concat(parts)
+
+
+# ---------------------------------------------------------------------- clustering + reports
+def cluster_changes(
+    cells: InconsistentCells,
+    params: ComparisonParams | None = None,
+    *,
+    source: str | None = None,
+    stamp: float | None = None,
+) -> list[ChangeReport]:
+    """Cluster inconsistent cells (exceeding and missing apart, each region apart), drop
+    clusters smaller than ``min_volume`` and turn the rest into reports, largest first
+    within each kind (exceeding first)."""
+    p = params or ComparisonParams()
+    if len(cells) == 0:
+        return []
+    nr = len(cells.region_ids) + 1
+    group = cells.kind.astype(np.int64) * nr + (cells.region.astype(np.int64) + 1)
+    cl = cluster_cells(
+        cells.box_min, cells.box_max, volume=cells.volume, confidence=cells.confidence,
+        cells=cells.cells, group=group, min_volume=p.min_volume,
+        eps=p.cluster_epsilon * cells.resolution,
+    )  # fmt: skip
+    order = np.lexsort((-cl.volume, cl.group // nr))
+    out = []
+    for c in order.tolist():
+        g = int(cl.group[c])
+        ri = g % nr - 1
+        out.append(ChangeReport(
+            kind=ChangeKind.from_code(g // nr),
+            center=tuple(float(v) for v in cl.center[c]),  # type: ignore[arg-type]
+            volume=float(cl.volume[c]),
+            bbox_min=tuple(float(v) for v in cl.bbox_min[c]),  # type: ignore[arg-type]
+            bbox_max=tuple(float(v) for v in cl.bbox_max[c]),  # type: ignore[arg-type]
+            cells=int(cl.cells[c]),
+            confidence=float(min(max(cl.confidence[c], 0.0), 1.0)),
+            region=cells.region_ids[ri] if ri >= 0 else None,
+            source=source,
+            stamp=stamp,
+        ))  # fmt: skip
+    return out
+
+
+def detect_changes(
+    model: MapLike | RegionModel,
+    target: MapLike,
+    params: ComparisonParams | None = None,
+    *,
+    source: str | None = None,
+    stamp: float | None = None,
+) -> ComparisonResult:
+    """Compare (mode 1 for a map model, mode 2 for a `RegionModel`) and cluster; the result
+    carries the wall time of both steps."""
+    p = params or ComparisonParams()
+    t0 = time.perf_counter()
+    if isinstance(model, RegionModel):
+        cells = compare_regions(model, target, p)
+    else:
+        cells = compare_maps(model, target, p)
+    changes = cluster_changes(cells, p, source=source, stamp=stamp)
+    return ComparisonResult(changes=changes, elapsed_ms=(time.perf_counter() - t0) * 1e3)
