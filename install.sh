@@ -25,6 +25,13 @@ fi
 
 python=${PYTHON:-python3}
 [ -x .venv/bin/python ] || "$python" -m venv .venv
-.venv/bin/python -m pip install -q --disable-pip-version-check --upgrade pip
-.venv/bin/python -m pip install -q --disable-pip-version-check -e ".${extras}"
+log=.venv/install.log
+echo "installing octodiff${extras} into .venv (log: $log)" >&2
+if ! { .venv/bin/python -m pip install --disable-pip-version-check --upgrade pip &&
+       .venv/bin/python -m pip install --disable-pip-version-check -e ".${extras}"; } >"$log" 2>&1
+then
+    tail -n 40 "$log" >&2
+    echo "install failed; the whole log is in $log" >&2
+    exit 1
+fi
 echo "octodiff installed in $(pwd)/.venv" >&2

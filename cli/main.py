@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from octodiff.cli import map_cmd
+from octodiff.cli import compare_cmd, map_cmd
 
 app = typer.Typer(
     name="octodiff",
@@ -14,6 +14,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(map_cmd.app, name="map")
+app.command("compare")(compare_cmd.compare)
 
 
 @app.command()

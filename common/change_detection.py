@@ -53,6 +53,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import TypeAlias
 
 import numba as nb
 import numpy as np
@@ -81,7 +82,7 @@ __all__ = [
     "detect_changes",
 ]
 
-MapLike = OccupancyMap | LeafSet
+MapLike: TypeAlias = OccupancyMap | LeafSet
 F64 = npt.NDArray[np.float64]
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
@@ -190,8 +191,8 @@ def _box_sum(a: np.ndarray, w: int) -> np.ndarray:
     for axis in range(3):
         src = out.copy()
         n = (nx, ny, nz)[axis]
-        for u in range((ny if axis == 0 else nx)):
-            for v in range((ny if axis == 2 else nz)):
+        for u in range(ny if axis == 0 else nx):
+            for v in range(ny if axis == 2 else nz):
                 buf[0] = 0.0
                 for t in range(n):
                     if axis == 0:
@@ -212,41 +213,54 @@ def _box_sum(a: np.ndarray, w: int) -> np.ndarray:
 
 
 @nb.njit(cache=True)
+def _diff_pass(
+    src_s: np.ndarray, src_q: np.ndarray, oth_s: np.ndarray, oth_q: np.ndarray,
+    win_known: np.ndarray, win_occ: np.ndarray, win_q: np.ndarray, windowed: bool,
+    lo: np.ndarray, hi: np.ndarray, thr: float, fill: bool, idx: np.ndarray,
+    conf: np.ndarray, ratio: np.ndarray,
+) -> int:  # fmt: skip
+    n = 0
+    for x in range(lo[0], hi[0]):
+        for y in range(lo[1], hi[1]):
+            for z in range(lo[2], hi[2]):
+                if src_s[x, y, z] != 2 or oth_s[x, y, z] == 0:
+                    continue
+                if windowed:
+                    k = win_known[x, y, z]
+                    r = win_occ[x, y, z] / k
+                    qo = win_q[x, y, z] / k
+                else:
+                    r = 1.0 if oth_s[x, y, z] == 2 else 0.0
+                    qo = oth_q[x, y, z]
+                if r < thr:
+                    if fill:
+                        idx[n, 0] = x
+                        idx[n, 1] = y
+                        idx[n, 2] = z
+                        conf[n] = src_q[x, y, z] * qo * (1.0 - r)
+                        ratio[n] = r
+                    n += 1
+    return n
+
+
 def _diff(
     src_s: np.ndarray, src_q: np.ndarray, oth_s: np.ndarray, oth_q: np.ndarray,
     win_known: np.ndarray, win_occ: np.ndarray, win_q: np.ndarray, windowed: bool,
-    lo: np.ndarray, hi: np.ndarray, thr: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:  # fmt: skip
+    lo: I64, hi: I64, thr: float,
+) -> tuple[I64, F32, F32]:  # fmt: skip
     """Cells in [lo, hi) (grid indices) occupied in ``src`` whose counterpart in ``oth`` is
     known and whose occupation ratio in ``oth`` is < thr: (indices (n, 3), confidence,
     ratio)."""
-    n = 0
-    for pass_ in range(2):
-        if pass_ == 1:
-            idx = np.empty((n, 3), dtype=np.int64)
-            conf = np.empty(n, dtype=np.float32)
-            ratio = np.empty(n, dtype=np.float32)
-            n = 0
-        for x in range(lo[0], hi[0]):
-            for y in range(lo[1], hi[1]):
-                for z in range(lo[2], hi[2]):
-                    if src_s[x, y, z] != 2 or oth_s[x, y, z] == 0:
-                        continue
-                    if windowed:
-                        k = win_known[x, y, z]
-                        r = win_occ[x, y, z] / k
-                        qo = win_q[x, y, z] / k
-                    else:
-                        r = 1.0 if oth_s[x, y, z] == 2 else 0.0
-                        qo = oth_q[x, y, z]
-                    if r < thr:
-                        if pass_ == 1:
-                            idx[n, 0] = x
-                            idx[n, 1] = y
-                            idx[n, 2] = z
-                            conf[n] = src_q[x, y, z] * qo * (1.0 - r)
-                            ratio[n] = r
-                        n += 1
+    args = (src_s, src_q, oth_s, oth_q, win_known, win_occ, win_q, windowed, lo, hi, thr)
+    idx = np.empty((0, 3), dtype=np.int64)
+    conf = np.empty(0, dtype=np.float32)
+    ratio = np.empty(0, dtype=np.float32)
+    n = _diff_pass(*args, False, idx, conf, ratio)
+    idx = np.empty((n, 3), dtype=np.int64)
+    conf = np.empty(n, dtype=np.float32)
+    ratio = np.empty(n, dtype=np.float32)
+    if n:
+        _diff_pass(*args, True, idx, conf, ratio)
     return idx, conf, ratio
 
 
@@ -341,9 +355,9 @@ def _threshold(m: MapLike, params: ComparisonParams) -> float:
     return float(logodds(params.occupancy_threshold))
 
 
-def _region_keys(region: SearchRegion, res: float) -> tuple[I64, I64]:
-    """Key range of the cells whose centres lie in the box (may be empty: kmin > kmax)."""
-    lo, hi = region.arrays()
+def _box_keys(lo: F64, hi: F64, res: float) -> tuple[I64, I64]:
+    """Key range of the cells whose centres lie in the box [lo, hi] (metres); may be empty
+    (kmin > kmax on some axis)."""
     with np.errstate(over="ignore", invalid="ignore"):
         kmin = np.ceil(lo / res - 0.5) + KEY_OFFSET
         kmax = np.floor(hi / res - 0.5) + KEY_OFFSET
@@ -353,7 +367,8 @@ def _region_keys(region: SearchRegion, res: float) -> tuple[I64, I64]:
 
 
 def _check_region(region: SearchRegion, res: float) -> tuple[I64, I64]:
-    kmin, kmax = _region_keys(region, res)
+    lo, hi = region.arrays()
+    kmin, kmax = _box_keys(lo, hi, res)
     if np.any(kmin > kmax):
         raise ValueError(
             f"empty search region: {region.as_list()} holds no cell centre at resolution "
@@ -519,8 +534,7 @@ def compare_regions(
     rkmin = np.empty((nreg, 3), dtype=np.int64)
     rkmax = np.empty((nreg, 3), dtype=np.int64)
     for r in range(nreg):  # per region, not per leaf
-        a, b = _region_keys(SearchRegion.model_construct(
-            min=tuple(arr.aabb_min[r]), max=tuple(arr.aabb_max[r])), res)  # fmt: skip
+        a, b = _box_keys(arr.aabb_min[r], arr.aabb_max[r], res)
         rkmin[r], rkmax[r] = np.maximum(a, skmin), np.minimum(b, skmax)
     live = (rkmin <= rkmax).all(axis=1)
     if not live.any():
@@ -535,13 +549,12 @@ def compare_regions(
         np.mod(arr.yaw, 2 * np.pi), 2 * np.pi
     )
     emit = ~arr.occupied & live
-    rkmax_live = np.where(live[:, None], rkmax, rkmin - 1)
     stats = np.zeros((nreg, 4))
     no_k = np.zeros((0, 3), dtype=np.int64)
     no_f = np.zeros(0, dtype=np.float32)
     no_i = np.zeros(0, dtype=np.int64)
     cos_y, sin_y = np.cos(arr.yaw), np.sin(arr.yaw)
-    _region_scan(keys, depth, occ, q, rkmin, rkmax_live, arr.center, arr.half, cos_y, sin_y,
+    _region_scan(keys, depth, occ, q, rkmin, rkmax, arr.center, arr.half, cos_y, sin_y,
                  aligned, emit, res, stats, True, no_k, no_f, no_i)  # fmt: skip
     known, nocc = stats[:, 0], stats[:, 1]
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -557,7 +570,7 @@ def compare_regions(
         out_k = np.empty((n_out, 3), dtype=np.int64)
         out_q = np.empty(n_out, dtype=np.float32)
         out_r = np.empty(n_out, dtype=np.int64)
-        _region_scan(keys, depth, occ, q, rkmin, rkmax_live, arr.center, arr.half, cos_y,
+        _region_scan(keys, depth, occ, q, rkmin, rkmax, arr.center, arr.half, cos_y,
                      sin_y, aligned, exceed, res, stats, False, out_k, out_q, out_r)  # fmt: skip
         bmin = (out_k - KEY_OFFSET).astype(np.float64) * res
         parts.append(InconsistentCells(
@@ -579,6 +592,10 @@ def compare_regions(
 
 
 # ---------------------------------------------------------------------- clustering + reports
+def _v3(a: F64) -> tuple[float, float, float]:
+    return (float(a[0]), float(a[1]), float(a[2]))
+
+
 def cluster_changes(
     cells: InconsistentCells,
     params: ComparisonParams | None = None,
@@ -606,10 +623,10 @@ def cluster_changes(
         ri = g % nr - 1
         out.append(ChangeReport(
             kind=ChangeKind.from_code(g // nr),
-            center=tuple(float(v) for v in cl.center[c]),  # type: ignore[arg-type]
+            center=_v3(cl.center[c]),
             volume=float(cl.volume[c]),
-            bbox_min=tuple(float(v) for v in cl.bbox_min[c]),  # type: ignore[arg-type]
-            bbox_max=tuple(float(v) for v in cl.bbox_max[c]),  # type: ignore[arg-type]
+            bbox_min=_v3(cl.bbox_min[c]),
+            bbox_max=_v3(cl.bbox_max[c]),
             cells=int(cl.cells[c]),
             confidence=float(min(max(cl.confidence[c], 0.0), 1.0)),
             region=cells.region_ids[ri] if ri >= 0 else None,

@@ -38,7 +38,7 @@ REGION_EXCEEDING_RATIO = 0.0
 REGION_MISSING_RATIO = 0.1
 
 
-class ChangeKind(str, enum.Enum):
+class ChangeKind(enum.StrEnum):
     """``exceeding``: something is there that should not be (new object); ``missing``: something
     that should be there is not (removed object)."""
 
@@ -146,9 +146,15 @@ class ChangeReport(BaseModel):
     stamp: float | None = Field(None, description="time of the target map, s since the epoch")
 
     def contract(self) -> dict[str, Any]:
-        """The fields of the CLI's JSON contract, in contract order."""
+        """The fields of the CLI's JSON contract, in contract order; coordinates rounded to
+        1e-6 m, volume to 1e-9 m^3, confidence to 1e-4."""
         d = self.model_dump(mode="json")
-        return {k: d[k] for k in CONTRACT_FIELDS}
+        out = {k: d[k] for k in CONTRACT_FIELDS}
+        for k in ("center", "bbox_min", "bbox_max"):
+            out[k] = [round(v, 6) + 0.0 for v in out[k]]
+        out["volume"] = round(out["volume"], 9)
+        out["confidence"] = round(out["confidence"], 4)
+        return out
 
 
 class ComparisonResult(BaseModel):

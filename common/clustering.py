@@ -296,7 +296,7 @@ def _per_box(values: npt.ArrayLike | None, n: int, default: float | int, dtype: 
              name: str) -> npt.NDArray[np.generic]:  # fmt: skip
     if values is None:
         return np.full(n, default, dtype=dtype)
-    a = np.ascontiguousarray(values, dtype=dtype).reshape(-1)
+    a: npt.NDArray[np.generic] = np.ascontiguousarray(values, dtype=dtype).reshape(-1)
     if a.shape[0] != n:
         raise ValueError(f"{name} has {a.shape[0]} values for {n} boxes")
     return a

@@ -58,3 +58,49 @@ class LeafSet:
         """The same leaves in OctoMap's depth-first (Morton) order."""
         order = np.argsort(keys_to_morton(self.keys), kind="stable")
         return LeafSet(self.resolution, self.keys[order], self.depth[order], self.log_odds[order])
+
+
+def prune_leaves(leaves: LeafSet) -> LeafSet:
+    """Collapse every node whose eight children are leaves of one value into a single leaf,
+    bottom-up, as ``OcTree::prune`` does. Vectorised per level."""
+    keys = leaves.keys.astype(np.uint64)
+    depth = leaves.depth.astype(np.int64)
+    vals = leaves.log_odds.astype(np.float32)
+    for d in range(TREE_DEPTH, 0, -1):
+        at = depth == d
+        if np.count_nonzero(at) < 8:
+            continue
+        sh = np.uint64(TREE_DEPTH - d + 1)  # parent's key bits at depth d - 1
+        pk = keys[at] >> sh
+        packed = pk[:, 0] | (pk[:, 1] << np.uint64(16)) | (pk[:, 2] << np.uint64(32))
+        order = np.argsort(packed, kind="stable")
+        sp, sv = packed[order], vals[at][order]
+        uniq, start, count = np.unique(sp, return_index=True, return_counts=True)
+        vmin = np.minimum.reduceat(sv, start)
+        vmax = np.maximum.reduceat(sv, start)
+        merge = (count == 8) & (vmin == vmax)
+        if not merge.any():
+            continue
+        merged_parent = np.zeros(sp.shape[0], dtype=bool)
+        merged_parent[start[merge]] = True
+        # every child of a merged parent goes
+        drop_sorted = np.repeat(merge, count)
+        idx_at = np.flatnonzero(at)[order]
+        keep = np.ones(depth.shape[0], dtype=bool)
+        keep[idx_at[drop_sorted]] = False
+        pkeys = np.stack(
+            [(uniq[merge] >> np.uint64(16 * a)) & np.uint64(0xFFFF) for a in range(3)], axis=1
+        ) << sh
+        keys = np.concatenate([keys[keep], pkeys])
+        depth = np.concatenate([depth[keep], np.full(int(merge.sum()), d - 1)])
+        vals = np.concatenate([vals[keep], vmin[merge]])
+    out = LeafSet(leaves.resolution, keys.astype(np.uint16), depth.astype(np.uint8), vals)
+    return out.sorted()
+
+
+def max_likelihood(leaves: LeafSet, threshold: float, lo_min: float, lo_max: float) -> LeafSet:
+    """Every leaf set to the clamping bound on its side of the threshold, as
+    ``OcTree::toMaxLikelihood`` (what a ``.bt`` file can hold)."""
+    occ = leaves.log_odds >= np.float32(threshold)
+    vals = np.where(occ, np.float32(lo_max), np.float32(lo_min)).astype(np.float32)
+    return LeafSet(leaves.resolution, leaves.keys, leaves.depth, vals)

@@ -25,7 +25,7 @@ import numpy.typing as npt
 
 from octodiff.common import voxel_store as vs
 from octodiff.common.camera import Intrinsics, depth_to_points, transform_points
-from octodiff.common.leaves import LeafSet
+from octodiff.common.leaves import LeafSet, max_likelihood, prune_leaves
 from octodiff.common.octree_keys import KEY_OFFSET, MAX_KEY, TREE_DEPTH, check_resolution
 from octodiff.common.raycast import (
     block_flags,
@@ -446,10 +446,16 @@ class OccupancyMap:
         return self.leaves()
 
     def save(self, path: str | Path) -> None:
-        """Write an OctoMap file: ``.bt`` (occupied/free only) or ``.ot`` (full log-odds)."""
+        """Write an OctoMap file: ``.bt`` (occupied / free only: like OctoMap's
+        ``writeBinary``, the leaves are first set to their maximum-likelihood value and
+        pruned again) or ``.ot`` (full log-odds)."""
         from octodiff.common.octomap_io import save_octomap
 
-        save_octomap(self.to_leaves(), path)
+        leaves = self.to_leaves()
+        if Path(path).suffix == ".bt":
+            sm = self.sensor_model
+            leaves = prune_leaves(max_likelihood(leaves, sm.lo_threshold, sm.lo_min, sm.lo_max))
+        save_octomap(leaves, path, occupancy_threshold=float(self.sensor_model.lo_threshold))
 
     @classmethod
     def load(cls, path: str | Path, sensor_model: SensorModel | None = None) -> OccupancyMap:

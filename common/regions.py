@@ -130,7 +130,7 @@ class SearchRegion(BaseModel):
         return np.asarray(((p >= lo) & (p <= hi)).all(axis=1))
 
 
-class Expect(str, enum.Enum):
+class Expect(enum.StrEnum):
     FREE = "free"
     OCCUPIED = "occupied"
 

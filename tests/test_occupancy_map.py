@@ -279,3 +279,37 @@ def test_organized_cloud_input_is_checked() -> None:
         m.insert_organized_cloud(np.zeros((10, 3)), [0, 0, 0])
     with pytest.raises(ValueError, match="alpha"):
         m.insert_organized_cloud(np.ones((4, 4, 3)), [0, 0, 0], focal=500.0, alpha=2.0)
+
+
+def test_saved_bt_is_byte_identical_to_octomaps(tmp_path, rng: np.random.Generator) -> None:  # type: ignore[no-untyped-def]
+    """The same scans in both: our .bt equals OctoMap's writeBinary output byte for byte
+    (which converts to maximum likelihood and prunes before writing), and our .ot equals
+    its write()."""
+    tree = ref.new_tree(0.05)
+    ours = OccupancyMap(0.05)
+    for _ in range(3):
+        pts, origin = noisy_wall_scan(rng)
+        ref.insert(tree, pts, origin, 2.0)
+        ours.insert_point_cloud(pts, origin, 2.0)
+    ours.save(tmp_path / "ours.ot")
+    tree.write(str(tmp_path / "theirs.ot").encode())
+    assert (tmp_path / "ours.ot").read_bytes() == (tmp_path / "theirs.ot").read_bytes()
+    ours.save(tmp_path / "ours.bt")
+    tree.writeBinary(str(tmp_path / "theirs.bt").encode())
+    assert (tmp_path / "ours.bt").read_bytes() == (tmp_path / "theirs.bt").read_bytes()
+
+
+def test_prune_leaves_merges_equal_siblings_only() -> None:
+    from octodiff.common.leaves import prune_leaves
+
+    base = np.array([32768, 32768, 32768], dtype=np.uint16)
+    kids = np.array([base + [x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)])
+    same = LeafSet(0.1, kids.astype(np.uint16), np.full(8, 16, np.uint8), np.full(8, -2.0, np.float32))
+    p = prune_leaves(same)
+    assert len(p) == 1 and p.depth[0] == 15 and p.keys[0].tolist() == base.tolist()
+    vals = np.full(8, -2.0, np.float32)
+    vals[3] = 1.0
+    mixed = LeafSet(0.1, kids.astype(np.uint16), np.full(8, 16, np.uint8), vals)
+    assert len(prune_leaves(mixed)) == 8
+    seven = LeafSet(0.1, kids[:7].astype(np.uint16), np.full(7, 16, np.uint8), vals[:7] * 0 - 2)
+    assert len(prune_leaves(seven)) == 7
