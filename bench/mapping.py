@@ -132,9 +132,21 @@ def octomap_leaves(tree):  # type: ignore[no-untyped-def]
 def run(name, frames, res, n_oct, repeats, rows):  # type: ignore[no-untyped-def]
     npts = statistics.median(len(_valid(g)) for g, _, _ in frames)
     sub = frames[:n_oct]
-    oct_t, tree = time_octomap(sub, res, False)
-    octd_t, tree_d = time_octomap(sub, res, True)
-    timed = {mode: time_ours(frames, res, mode, repeats) for mode in MODES}
+    # Round-robin over the implementations in every repeat, so that a load change on a
+    # shared machine hits all of them alike.
+    oct_t: list[float] = []
+    octd_t: list[float] = []
+    times: dict[str, list[float]] = {mode: [] for mode in MODES}
+    maps = {}
+    for _ in range(repeats):
+        t, tree = time_octomap(sub, res, False)
+        oct_t += t
+        t, tree_d = time_octomap(sub, res, True)
+        octd_t += t
+        for mode in MODES:
+            t, maps[mode] = time_ours(frames, res, mode, 1)
+            times[mode] += t
+    timed = {mode: (times[mode], maps[mode]) for mode in MODES}
     # agreement with OctoMap's map of the frames both integrated
     L = octomap_leaves(tree)
     agree = {}
@@ -148,7 +160,8 @@ def run(name, frames, res, n_oct, repeats, rows):  # type: ignore[no-untyped-def
     for label, t, ag, mem in [
         ("octomap", oct_t, 1.0, tree.memoryUsage()),
         ("octomap discretize", octd_t, agree_d, tree_d.memoryUsage()),
-        *[(f"octodiff {mode}", timed[mode][0], agree[mode], timed[mode][1].memory_bytes())
+        *[(f"octodiff {mode}", timed[mode][0], agree[mode],
+           timed[mode][1].memory_bytes() + timed[mode][1].scratch_bytes())
           for mode in MODES],
     ]:
         ms = statistics.median(t) * 1e3

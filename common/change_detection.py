@@ -18,15 +18,16 @@ answer of its 8**k cells, in both maps and both directions:
 
 - *exceeding*: a target-occupied cell whose model counterpart is known, with the model's
   occupation ratio over the cell's neighbourhood (``ratio_window`` cells each way, 0: the cell
-  itself) ``< exceeding_ratio``;
+  itself) ``< exceeding_ratio``. The counterpart itself must be free: a window can excuse a
+  cell (an occupied model cell next to it: a one-cell shift), never accuse one that agrees;
 - *missing*: the same with the roles swapped (model-occupied cell, target ratio
   ``< missing_ratio``): missing objects are found as well as new ones, unlike PCL's change
   detector the seed first used;
 - unknown on either side (the counterpart cell never observed) is inconclusive and ignored.
 
 With ``ratio_window = 0`` the ratio of one cell is 0 or 1, which is the seed's test at the
-finest level; a window gives the threshold something to weigh, e.g. tolerance of a one-cell
-shift. The work is vectorised over the *search region* only: the leaves of both maps that
+finest level (any threshold in (0, 1] gives the same answer, 0 finds nothing); a window gives
+the threshold something to weigh. The work is vectorised over the *search region* only: the leaves of both maps that
 intersect it are rasterised into dense tiles (compiled code, at most ``TILE_CELLS`` cells each)
 and compared in one pass.
 
@@ -223,14 +224,15 @@ def _diff_pass(
     for x in range(lo[0], hi[0]):
         for y in range(lo[1], hi[1]):
             for z in range(lo[2], hi[2]):
-                if src_s[x, y, z] != 2 or oth_s[x, y, z] == 0:
+                # occupied here, known free there; the window can only excuse, never accuse
+                if src_s[x, y, z] != 2 or oth_s[x, y, z] != 1:
                     continue
                 if windowed:
                     k = win_known[x, y, z]
                     r = win_occ[x, y, z] / k
                     qo = win_q[x, y, z] / k
                 else:
-                    r = 1.0 if oth_s[x, y, z] == 2 else 0.0
+                    r = 0.0
                     qo = oth_q[x, y, z]
                 if r < thr:
                     if fill:
@@ -249,8 +251,8 @@ def _diff(
     lo: I64, hi: I64, thr: float,
 ) -> tuple[I64, F32, F32]:  # fmt: skip
     """Cells in [lo, hi) (grid indices) occupied in ``src`` whose counterpart in ``oth`` is
-    known and whose occupation ratio in ``oth`` is < thr: (indices (n, 3), confidence,
-    ratio)."""
+    known free and whose occupation ratio in ``oth`` (over the window) is < thr: (indices
+    (n, 3), confidence, ratio)."""
     args = (src_s, src_q, oth_s, oth_q, win_known, win_occ, win_q, windowed, lo, hi, thr)
     idx = np.empty((0, 3), dtype=np.int64)
     conf = np.empty(0, dtype=np.float32)

@@ -362,7 +362,7 @@ def cluster_cells(
     labels = cluster_labels(lo, hi, group=grp, eps=eps)
     k = int(labels.max()) + 1 if n else 0
     v, c, bmin, bmax, count, cl, cf, g = _stats(labels, k, lo, hi, vol, conf, ncell, grp)
-    keep = v >= min_volume
+    keep = v >= min_volume * (1.0 - 1e-9)  # box volumes carry float rounding
     if not keep.all():
         new = np.cumsum(keep) - 1
         labels = np.where(keep[labels], new[labels], -1) if n else labels

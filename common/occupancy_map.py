@@ -195,7 +195,7 @@ class OccupancyMap:
         max_range: float = -1.0,
         *,
         focal: float | None = None,
-        alpha: float = 0.7,
+        alpha: float = 1.0,
     ) -> ScanStats:
         """Fast mode for an organised cloud (H x W x 3, NaN where no return) seen from one
         origin, e.g. a depth camera frame: the occupied cells are exactly those of
@@ -203,8 +203,11 @@ class OccupancyMap:
         the rays of a coarser pixel grid less than ``alpha`` cells apart, so most of each
         ray's near part is skipped. What it trades: free cells at the borders of the frustum
         and of depth edges, where the skipped rays would have clipped a cell that no coarser
-        ray crosses (bench/mapping.py measures the agreement). ``focal``: the camera's focal
-        length in pixels (estimated from the cloud if not given)."""
+        ray crosses. ``alpha`` <= 0.7 guarantees every cell inside a bundle is still crossed
+        (a cube shows a disc of radius s/2 to any ray); the default 1.0 is measured to agree
+        on >= 99.99 % of the known volume with the exact mode on noisy rack frames and is
+        ~15 % faster (bench/mapping.py). ``focal``: the camera's focal length in pixels
+        (estimated from the cloud if not given)."""
         grid = np.asarray(points)
         if grid.ndim != 3 or grid.shape[2] != 3:
             raise ValueError(f"an organised cloud must have shape (H, W, 3), got {grid.shape}")
@@ -215,8 +218,8 @@ class OccupancyMap:
             focal = _estimate_focal(pts.reshape(h, w, 3), o)
         if not (focal > 0 and np.isfinite(focal)):
             raise ValueError(f"focal must be a positive number of pixels, got {focal}")
-        if not 0 < alpha <= 0.7:
-            raise ValueError(f"alpha must be in (0, 0.7], got {alpha}")
+        if not 0 < alpha <= 2.0:
+            raise ValueError(f"alpha must be in (0, 2], got {alpha}")
         okey = np.floor(o.astype(np.float64) / self.resolution) + KEY_OFFSET
         if not ((okey >= 0) & (okey <= MAX_KEY)).all():
             raise ValueError(f"origin {o.tolist()} is outside the map's key space")
@@ -404,6 +407,10 @@ class OccupancyMap:
         return int(
             used_rows * vs.BLOCK_CELLS * 4 + self._blocks.nbytes() + self._coarse.nbytes()
         )
+
+    def scratch_bytes(self) -> int:
+        """Bytes of the per-scan scratch grid kept between scans (peak = map + scratch)."""
+        return int(self._scratch.nbytes)
 
     def bounds(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]] | None:
         """(min corner, max corner) of all known leaves in metres, or None if empty."""

@@ -159,7 +159,7 @@ def mark_scan(points, origin, max_range, resolution, scratch, k0, dims):  # type
         )
         hit[i] = is_hit
         _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims)
-    for i in range(n):
+    for i in nb.prange(n):  # all writes are 2, after the free pass: races are benign
         if hit[i]:
             j = _index(
                 k0, dims, _key(points[i, 0], res_factor), _key(points[i, 1], res_factor),
@@ -428,7 +428,7 @@ def mark_depth_fast(points, height, width, origin, max_range, resolution, focal,
         else:
             _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch, k0,
                              dims)
-    for i in range(n):
+    for i in nb.prange(n):  # all writes are 2, after the free pass: races are benign
         if hit[i]:
             j = _index(
                 k0, dims, _key(points[i, 0], res_factor), _key(points[i, 1], res_factor),

@@ -278,7 +278,7 @@ def test_organized_cloud_input_is_checked() -> None:
     with pytest.raises(ValueError, match=r"\(H, W, 3\)"):
         m.insert_organized_cloud(np.zeros((10, 3)), [0, 0, 0])
     with pytest.raises(ValueError, match="alpha"):
-        m.insert_organized_cloud(np.ones((4, 4, 3)), [0, 0, 0], focal=500.0, alpha=2.0)
+        m.insert_organized_cloud(np.ones((4, 4, 3)), [0, 0, 0], focal=500.0, alpha=3.0)
 
 
 def test_saved_bt_is_byte_identical_to_octomaps(tmp_path, rng: np.random.Generator) -> None:  # type: ignore[no-untyped-def]
