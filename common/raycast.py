@@ -84,11 +84,25 @@ def _walk(scratch, idx, idx_end, n_end, flen, tD, dD, sD, iD, tA, dA, sA, iA, tB
 
 
 @nb.njit(cache=True)
-def _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims):  # type: ignore[no-untyped-def]
-    """Mark the cells from origin o to end e (end cell excluded) as free (1), exactly the
-    cells of OctoMap's ``computeRayKeys``."""
+def _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch, k0, dims):  # type: ignore[no-untyped-def]
+    """Mark as free (1) the cells of OctoMap's ``computeRayKeys`` from origin o to end e
+    (end cell excluded), starting at distance ``t0`` along the ray: the DDA state is that of
+    the cell there, measured from the true origin, so ``t0 = 0`` is the whole ray."""
     lim = 2 * KEY_OFFSET
-    k0x, k0y, k0z = _key(ox, res_factor), _key(oy, res_factor), _key(oz, res_factor)
+    dx = np.float32(ex - ox)
+    dy = np.float32(ey - oy)
+    dz = np.float32(ez - oz)
+    n2 = np.float32(np.float32(np.float32(dx * dx) + np.float32(dy * dy)) + np.float32(dz * dz))
+    length = np.float32(math.sqrt(np.float64(n2)))
+    if length <= 0:
+        return
+    dx = np.float32(dx / length)
+    dy = np.float32(dy / length)
+    dz = np.float32(dz / length)
+    sx = np.float32(ox + np.float32(dx * np.float32(t0)))
+    sy = np.float32(oy + np.float32(dy * np.float32(t0)))
+    sz = np.float32(oz + np.float32(dz * np.float32(t0)))
+    k0x, k0y, k0z = _key(sx, res_factor), _key(sy, res_factor), _key(sz, res_factor)
     kex, key_, kez = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
     inside = (
         0 <= k0x < lim and 0 <= k0y < lim and 0 <= k0z < lim
@@ -99,22 +113,16 @@ def _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dim
     idx = _index(k0, dims, k0x, k0y, k0z)
     idx_end = _index(k0, dims, kex, key_, kez)
     if idx < 0 or idx_end < 0:
-        return  # the caller's box holds origin and end cells; anything else is not ours
+        return
     if scratch[idx] == 0:
         scratch[idx] = 1
-    dx = np.float32(ex - ox)
-    dy = np.float32(ey - oy)
-    dz = np.float32(ez - oz)
-    n2 = np.float32(np.float32(np.float32(dx * dx) + np.float32(dy * dy)) + np.float32(dz * dz))
-    length = np.float32(math.sqrt(np.float64(n2)))
-    dx = np.float32(dx / length)
-    dy = np.float32(dy / length)
-    dz = np.float32(dz / length)
-    sx, tx, ddx = _axis_init(k0x, ox, dx, resolution)
-    sy, ty, ddy = _axis_init(k0y, oy, dy, resolution)
-    sz, tz, ddz = _axis_init(k0z, oz, dz, resolution)
-    stx, sty, stz = sx, sy * dims[0], sz * dims[0] * dims[1]
+    ax_, tx, ddx = _axis_init(k0x, ox, dx, resolution)
+    ay_, ty, ddy = _axis_init(k0y, oy, dy, resolution)
+    az_, tz, ddz = _axis_init(k0z, oz, dz, resolution)
+    # monotone axes: if the start cell is already past the end along an axis (rounding at
+    # the start point), the end cell is unreachable; the length test ends the walk then.
     n_end = abs(kex - k0x) + abs(key_ - k0y) + abs(kez - k0z)
+    stx, sty, stz = ax_, ay_ * dims[0], az_ * dims[0] * dims[1]
     fl = np.float64(length)
     ax, ay, az = abs(dx), abs(dy), abs(dz)
     if ax >= ay and ax >= az:
@@ -123,6 +131,13 @@ def _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dim
         _walk(scratch, idx, idx_end, n_end, fl, ty, ddy, sty, 1, tx, ddx, stx, 0, tz, ddz, stz, 2)
     else:
         _walk(scratch, idx, idx_end, n_end, fl, tz, ddz, stz, 2, tx, ddx, stx, 0, ty, ddy, sty, 1)
+
+
+@nb.njit(cache=True)
+def _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims):  # type: ignore[no-untyped-def]
+    """Mark the cells from origin o to end e (end cell excluded) as free (1), exactly the
+    cells of OctoMap's ``computeRayKeys``."""
+    _trace_free_from(ox, oy, oz, ex, ey, ez, 0.0, resolution, res_factor, scratch, k0, dims)
 
 
 @nb.njit(cache=True, inline="always")
@@ -331,55 +346,6 @@ def _level(u: int, v: int) -> int:
     return lvl
 
 
-@nb.njit(cache=True)
-def _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch, k0, dims):  # type: ignore[no-untyped-def]
-    """As `_trace_free`, but starting at distance ``t0`` along the ray (the DDA state is
-    initialised for the cell there, measured from the true origin)."""
-    lim = 2 * KEY_OFFSET
-    dx = np.float32(ex - ox)
-    dy = np.float32(ey - oy)
-    dz = np.float32(ez - oz)
-    n2 = np.float32(np.float32(np.float32(dx * dx) + np.float32(dy * dy)) + np.float32(dz * dz))
-    length = np.float32(math.sqrt(np.float64(n2)))
-    if length <= 0:
-        return
-    dx = np.float32(dx / length)
-    dy = np.float32(dy / length)
-    dz = np.float32(dz / length)
-    sx = np.float32(ox + np.float32(dx * np.float32(t0)))
-    sy = np.float32(oy + np.float32(dy * np.float32(t0)))
-    sz = np.float32(oz + np.float32(dz * np.float32(t0)))
-    k0x, k0y, k0z = _key(sx, res_factor), _key(sy, res_factor), _key(sz, res_factor)
-    kex, key_, kez = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
-    inside = (
-        0 <= k0x < lim and 0 <= k0y < lim and 0 <= k0z < lim
-        and 0 <= kex < lim and 0 <= key_ < lim and 0 <= kez < lim
-    )  # fmt: skip
-    if not inside or (k0x == kex and k0y == key_ and k0z == kez):
-        return
-    idx = _index(k0, dims, k0x, k0y, k0z)
-    idx_end = _index(k0, dims, kex, key_, kez)
-    if idx < 0 or idx_end < 0:
-        return
-    if scratch[idx] == 0:
-        scratch[idx] = 1
-    ax_, tx, ddx = _axis_init(k0x, ox, dx, resolution)
-    ay_, ty, ddy = _axis_init(k0y, oy, dy, resolution)
-    az_, tz, ddz = _axis_init(k0z, oz, dz, resolution)
-    # monotone axes: if the start cell is already past the end along an axis (rounding at
-    # the start point), the end cell is unreachable; the length test ends the walk then.
-    n_end = abs(kex - k0x) + abs(key_ - k0y) + abs(kez - k0z)
-    stx, sty, stz = ax_, ay_ * dims[0], az_ * dims[0] * dims[1]
-    fl = np.float64(length)
-    ax, ay, az = abs(dx), abs(dy), abs(dz)
-    if ax >= ay and ax >= az:
-        _walk(scratch, idx, idx_end, n_end, fl, tx, ddx, stx, 0, ty, ddy, sty, 1, tz, ddz, stz, 2)
-    elif ay >= az:
-        _walk(scratch, idx, idx_end, n_end, fl, ty, ddy, sty, 1, tx, ddx, stx, 0, tz, ddz, stz, 2)
-    else:
-        _walk(scratch, idx, idx_end, n_end, fl, tz, ddz, stz, 2, tx, ddx, stx, 0, ty, ddy, sty, 1)
-
-
 @nb.njit(cache=True, parallel=True)
 def mark_depth_fast(points, height, width, origin, max_range, resolution, focal, alpha,  # type: ignore[no-untyped-def]
                     scratch, k0, dims):
@@ -423,11 +389,7 @@ def mark_depth_fast(points, height, width, origin, max_range, resolution, focal,
             continue
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         ex, ey, ez, _ = _clip_to_range(ox, oy, oz, px, py, pz, max_range)
-        if t0 == 0.0:
-            _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims)
-        else:
-            _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch, k0,
-                             dims)
+        _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch, k0, dims)
     for i in nb.prange(n):  # all writes are 2, after the free pass: races are benign
         if hit[i]:
             j = _index(

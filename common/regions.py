@@ -40,6 +40,7 @@ from pydantic import (
     FiniteFloat,
     ValidationError,
     field_serializer,
+    field_validator,
     model_validator,
 )
 
@@ -196,17 +197,19 @@ class RegionModel(BaseModel):
     search_region: SearchRegion | None = None
     regions: list[Region]
 
-    @model_validator(mode="after")
-    def _unique_ids(self) -> RegionModel:
+    @field_validator("regions")
+    @classmethod
+    def _unique_ids(cls, regions: list[Region]) -> list[Region]:
+        # a field validator (not a model one) so a bad assignment leaves the model unchanged
         seen: set[RegionId] = set()
         dup = []
-        for r in self.regions:
+        for r in regions:
             if r.id in seen:
                 dup.append(r.id)
             seen.add(r.id)
         if dup:
             raise ValueError(f"region ids must be unique, repeated: {sorted(map(str, dup))}")
-        return self
+        return regions
 
     @field_serializer("search_region")
     def _ser_search(self, v: SearchRegion | None) -> list[float] | None:

@@ -89,7 +89,7 @@ def test_yaml_and_json_round_trip(tmp_path: Path) -> None:
     ("regions:\n  - {id: a, center: [0, 0, 0], size: [1, 1, 1], expect: maybe}\n",
      "regions[0].expect", "'free' or 'occupied'"),
     ("regions:\n  - {id: a, center: [0, 0], size: [1, 1, 1], expect: free}\n",
-     "regions[0].center", "3 items"),
+     "regions[0].center[2]", "Field required"),
     ("regions:\n  - {id: a, centre: [0, 0, 0], size: [1, 1, 1], expect: free}\n",
      "regions[0].centre", "Extra inputs"),
     ("regions:\n  - {id: a, center: [0, 0, .nan], size: [1, 1, 1], expect: free}\n",
@@ -98,7 +98,7 @@ def test_yaml_and_json_round_trip(tmp_path: Path) -> None:
     ("search_region: [0, 0, 0, 1, 0, 1]\nregions: []\n", "search_region",
      "empty search region"),
     ("regions:\n  - {id: a, center: [0, 0, 0], size: [1, 1, 1], expect: free}\n"
-     "  - {id: a, center: [1, 0, 0], size: [1, 1, 1], expect: free}\n", "(top level)",
+     "  - {id: a, center: [1, 0, 0], size: [1, 1, 1], expect: free}\n", "regions",
      "unique"),
     ("search_region: [0, 0, 0, 1, 1, 1]\n", "regions", "Field required"),
 ])  # fmt: skip
@@ -142,6 +142,7 @@ def test_runtime_edits_are_validated() -> None:
     assert m.get("a").size == (2, 2, 2)  # unchanged by the failed update
     with pytest.raises(ValueError, match="unique"):
         m.regions = [m.get("a"), m.get("a")]
+    assert m.ids() == ["a", "b"]  # unchanged by the failed assignment
     m.remove("b")
     assert m.ids() == ["a"]
     with pytest.raises(KeyError):
