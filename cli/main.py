@@ -14,6 +14,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 app.add_typer(map_cmd.app, name="map")
+app.add_typer(__import__("octodiff.cli.sim_cmd", fromlist=["app"]).app, name="sim")
+app.command("eval")(__import__("octodiff.cli.eval_cmd", fromlist=["x"]).eval_command)
 app.command("compare")(compare_cmd.compare)
 
 

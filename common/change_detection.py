@@ -27,9 +27,10 @@ answer of its 8**k cells, in both maps and both directions:
 
 With ``ratio_window = 0`` the ratio of one cell is 0 or 1, which is the seed's test at the
 finest level (any threshold in (0, 1] gives the same answer, 0 finds nothing); a window gives
-the threshold something to weigh. The work is vectorised over the *search region* only: the leaves of both maps that
-intersect it are rasterised into dense tiles (compiled code, at most ``TILE_CELLS`` cells each)
-and compared in one pass.
+the threshold something to weigh. The work is vectorised over the *search region* only: the
+leaves of both maps that intersect it are rasterised into dense tiles (compiled code, at most
+``TILE_CELLS`` cells each) and compared in one pass; a window is evaluated only at the cells
+that disagree.
 
 **Mode 2.** For every region, the target's known volume whose cell centres lie in the box
 (optionally yawed about z) gives the ratio. A ``free`` region with ratio ``> exceeding_ratio``
@@ -184,42 +185,12 @@ def _rasterize(
 
 
 @nb.njit(cache=True)
-def _box_sum(a: np.ndarray, w: int) -> np.ndarray:
-    """Sum of ``a`` over the (2w+1)^3 neighbourhood of every cell (clipped at the edges)."""
-    out = a.copy()
-    nx, ny, nz = a.shape
-    buf = np.empty(max(nx, max(ny, nz)) + 1)
-    for axis in range(3):
-        src = out.copy()
-        n = (nx, ny, nz)[axis]
-        for u in range(ny if axis == 0 else nx):
-            for v in range(ny if axis == 2 else nz):
-                buf[0] = 0.0
-                for t in range(n):
-                    if axis == 0:
-                        buf[t + 1] = buf[t] + src[t, u, v]
-                    elif axis == 1:
-                        buf[t + 1] = buf[t] + src[u, t, v]
-                    else:
-                        buf[t + 1] = buf[t] + src[u, v, t]
-                for t in range(n):
-                    s = buf[min(t + w + 1, n)] - buf[max(t - w, 0)]
-                    if axis == 0:
-                        out[t, u, v] = s
-                    elif axis == 1:
-                        out[u, t, v] = s
-                    else:
-                        out[u, v, t] = s
-    return out
-
-
-@nb.njit(cache=True)
 def _diff_pass(
-    src_s: np.ndarray, src_q: np.ndarray, oth_s: np.ndarray, oth_q: np.ndarray,
-    win_known: np.ndarray, win_occ: np.ndarray, win_q: np.ndarray, windowed: bool,
+    src_s: np.ndarray, src_q: np.ndarray, oth_s: np.ndarray, oth_q: np.ndarray, w: int,
     lo: np.ndarray, hi: np.ndarray, thr: float, fill: bool, idx: np.ndarray,
     conf: np.ndarray, ratio: np.ndarray,
 ) -> int:  # fmt: skip
+    nx, ny, nz = oth_s.shape
     n = 0
     for x in range(lo[0], hi[0]):
         for y in range(lo[1], hi[1]):
@@ -227,13 +198,23 @@ def _diff_pass(
                 # occupied here, known free there; the window can only excuse, never accuse
                 if src_s[x, y, z] != 2 or oth_s[x, y, z] != 1:
                     continue
-                if windowed:
-                    k = win_known[x, y, z]
-                    r = win_occ[x, y, z] / k
-                    qo = win_q[x, y, z] / k
-                else:
-                    r = 0.0
-                    qo = oth_q[x, y, z]
+                r = 0.0
+                qo = oth_q[x, y, z]
+                if w > 0:  # the other map's known cells in the (2w+1)^3 neighbourhood
+                    known = 0
+                    occ = 0
+                    qsum = 0.0
+                    for u in range(max(x - w, 0), min(x + w + 1, nx)):
+                        for v in range(max(y - w, 0), min(y + w + 1, ny)):
+                            for t in range(max(z - w, 0), min(z + w + 1, nz)):
+                                st = oth_s[u, v, t]
+                                if st != 0:
+                                    known += 1
+                                    qsum += oth_q[u, v, t]
+                                    if st == 2:
+                                        occ += 1
+                    r = occ / known
+                    qo = qsum / known
                 if r < thr:
                     if fill:
                         idx[n, 0] = x
@@ -246,14 +227,13 @@ def _diff_pass(
 
 
 def _diff(
-    src_s: np.ndarray, src_q: np.ndarray, oth_s: np.ndarray, oth_q: np.ndarray,
-    win_known: np.ndarray, win_occ: np.ndarray, win_q: np.ndarray, windowed: bool,
+    src_s: np.ndarray, src_q: np.ndarray, oth_s: np.ndarray, oth_q: np.ndarray, w: int,
     lo: I64, hi: I64, thr: float,
 ) -> tuple[I64, F32, F32]:  # fmt: skip
     """Cells in [lo, hi) (grid indices) occupied in ``src`` whose counterpart in ``oth`` is
     known free and whose occupation ratio in ``oth`` (over the window) is < thr: (indices
     (n, 3), confidence, ratio)."""
-    args = (src_s, src_q, oth_s, oth_q, win_known, win_occ, win_q, windowed, lo, hi, thr)
+    args = (src_s, src_q, oth_s, oth_q, w, lo, hi, thr)
     idx = np.empty((0, 3), dtype=np.int64)
     conf = np.empty(0, dtype=np.float32)
     ratio = np.empty(0, dtype=np.float32)
@@ -433,18 +413,6 @@ def _grid(leaves: LeafSet, thr: float, k0: I64, dims: I64) -> tuple[np.ndarray, 
     return gs, gq
 
 
-def _window(gs: np.ndarray, gq: np.ndarray, w: int) -> tuple[np.ndarray, ...]:
-    known = (gs > 0).astype(np.float32)
-    return (
-        _box_sum(known, w),
-        _box_sum((gs == 2).astype(np.float32), w),
-        _box_sum(gq * known, w),
-    )
-
-
-_DUMMY3 = np.zeros((1, 1, 1), dtype=np.float32)
-
-
 # ---------------------------------------------------------------------- mode 1
 def compare_maps(
     model: MapLike, target: MapLike, params: ComparisonParams | None = None
@@ -487,16 +455,11 @@ def compare_maps(
         ts, tq = _grid(tl, tthr, g0, dims)
         ilo = np.full(3, w, dtype=np.int64)
         ihi = ilo + (hi - lo + 1)
-        if w > 0:
-            mk, mo, mqs = _window(ms, mq, w)
-            tk, to, tqs = _window(ts, tq, w)
-        else:
-            mk = mo = mqs = tk = to = tqs = _DUMMY3
-        for kind, args, thr in (
-            (EXCEEDING, (ts, tq, ms, mq, mk, mo, mqs), ex_thr),
-            (MISSING, (ms, mq, ts, tq, tk, to, tqs), mi_thr),
+        for kind, (src_s, src_q, oth_s, oth_q), thr in (
+            (EXCEEDING, (ts, tq, ms, mq), ex_thr),
+            (MISSING, (ms, mq, ts, tq), mi_thr),
         ):
-            idx, conf, ratio = _diff(*args, w > 0, ilo, ihi, float(thr))
+            idx, conf, ratio = _diff(src_s, src_q, oth_s, oth_q, w, ilo, ihi, float(thr))
             if idx.shape[0] == 0:
                 continue
             bmin = (idx + (g0 - KEY_OFFSET)).astype(np.float64) * res

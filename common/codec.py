@@ -63,7 +63,7 @@ import re
 from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from enum import Enum
-from typing import Any, ClassVar, TypeVar, get_args
+from typing import Any, ClassVar, TypeVar, get_args, overload
 
 import msgpack
 import numpy as np
@@ -136,7 +136,7 @@ class EncodeError(ValueError):
 
 
 def _wire_dtype(spec: Any) -> np.dtype[Any]:
-    dt = np.dtype(spec).newbyteorder("<")
+    dt: np.dtype[Any] = np.dtype(spec).newbyteorder("<")
     if dt.str not in _DTYPES:
         raise TypeError(f"dtype {np.dtype(spec)} cannot travel (allowed: {sorted(_DTYPES)})")
     return dt
@@ -444,8 +444,6 @@ class Message(BaseModel):
             return NotImplemented
         return _deep_eq(self.__dict__, other.__dict__)
 
-    __hash__ = None  # type: ignore[assignment]  # arrays make messages unhashable
-
     @property
     def schema_name(self) -> str:
         return self.SCHEMA
@@ -614,15 +612,26 @@ def _summarise(e: ValidationError, limit: int = 3) -> str:
     return "; ".join(parts) + more
 
 
+@overload
+def decode(
+    data: bytes | bytearray | memoryview, expected: None = None, *, max_bytes: int = ...
+) -> Message: ...
+
+
+@overload
+def decode(
+    data: bytes | bytearray | memoryview, expected: type[M], *, max_bytes: int = ...
+) -> M: ...
+
+
 def decode(
     data: bytes | bytearray | memoryview,
-    expected: type[M] | None = None,
+    expected: type[Message] | None = None,
     *,
     max_bytes: int = DEFAULT_MAX_BYTES,
-) -> M:
+) -> Message:
     """The message in ``data``. ``expected``: the type (or a base type) it must be.
-    Anything wrong raises :class:`DecodeError`; a non-bytes argument raises ``TypeError``.
-    (Typed as ``M``; without ``expected`` the result is a :class:`Message`.)"""
+    Anything wrong raises :class:`DecodeError`; a non-bytes argument raises ``TypeError``."""
     buf = _as_bytes(data)
     obj = _unpack(buf, max_bytes)
     cls = _header(obj, expected)
@@ -633,7 +642,7 @@ def decode(
         raise DecodeError(_summarise(e), cls.SCHEMA) from None
     except Exception as e:  # a validator that raised something else on hostile input
         raise DecodeError(f"invalid: {type(e).__name__}: {e}", cls.SCHEMA) from None
-    return msg  # type: ignore[return-value]
+    return msg
 
 
 def peek_schema(

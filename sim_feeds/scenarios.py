@@ -116,7 +116,8 @@ class TruthEntry(BaseModel):
     kind: str
     boxes: list[Box6] = Field(min_length=1)
     visible_px: int | None = Field(
-        None, description="sensor pixels on it (see module doc); None: not measured (visible)"
+        default=None,
+        description="sensor pixels on it (see module doc); None: not measured (visible)",
     )
     note: str = ""
 
@@ -137,9 +138,9 @@ class SensorSpec(BaseModel):
 
     trajectory: str = "arm_sweep"
     rack: str | None = None
-    laps: float = Field(1.0, gt=0)
-    speed: float = Field(0.6, gt=0)
-    duration: float | None = Field(None, gt=0)
+    laps: float = Field(default=1.0, gt=0)
+    speed: float = Field(default=0.6, gt=0)
+    duration: float | None = Field(default=None, gt=0)
     params: dict[str, Any] = Field(default_factory=dict)
 
     @field_validator("trajectory")
@@ -161,6 +162,9 @@ class SensorSpec(BaseModel):
         return self.model_dump_json()
 
 
+DEFAULT_SENSOR = SensorSpec()
+
+
 class PairSpec(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
@@ -168,7 +172,7 @@ class PairSpec(BaseModel):
     model: str
     target: str
     situation: str | None = None
-    sensor: SensorSpec | None = Field(None, description="overrides the set's sensor")
+    sensor: SensorSpec | None = Field(default=None, description="overrides the set's sensor")
     truth: list[TruthEntry]
 
     def entries(self, status: Status | Iterable[Status]) -> list[TruthEntry]:
@@ -195,12 +199,12 @@ class ScenarioSet(BaseModel):
     name: str
     description: str = ""
     seed: int | None = None
-    sensor: SensorSpec = SensorSpec()
+    sensor: SensorSpec = DEFAULT_SENSOR
     search_region: Box6 | None = Field(
-        None, description="where changes are looked for (seed: a box around the rack)"
+        default=None, description="where changes are looked for (seed: a box around the rack)"
     )
-    match_margin: float = Field(MATCH_MARGIN, ge=0.0)
-    min_visible_px: int = Field(MIN_VISIBLE_PX, ge=0)
+    match_margin: float = Field(default=MATCH_MARGIN, ge=0.0)
+    min_visible_px: int = Field(default=MIN_VISIBLE_PX, ge=0)
     tracked_kinds: list[str] = Field(default_factory=lambda: [ObjectKind.BOX.value])
     scene_files: dict[str, str] = Field(default_factory=dict)
     scene_notes: dict[str, list[str]] = Field(default_factory=dict)
@@ -259,7 +263,7 @@ class _Dumper(yaml.SafeDumper):
     """Lists of scalars (boxes, vectors) on one line."""
 
 
-def _repr_list(dumper: yaml.SafeDumper, data: list[Any]) -> yaml.Node:
+def _repr_list(dumper: yaml.SafeDumper, data: Sequence[Any]) -> yaml.Node:
     flow = all(isinstance(v, (int, float, str, bool)) or v is None for v in data)
     return dumper.represent_sequence("tag:yaml.org,2002:seq", data, flow_style=flow)
 
@@ -325,20 +329,29 @@ def visible_pixels(
     scene: Scene, sensor: SensorSpec, views: int = VISIBILITY_VIEWS
 ) -> dict[str, int]:
     """Pixels of each object seen in noise-free QVGA renders from ``views`` poses spread over
-    the sensor's trajectory (within the camera's range), summed. Cheap: one ray cast per view.
-    """
+    the sensor's trajectory (within the camera's range), summed (scaled to
+    ``VISIBILITY_VIEWS`` views, so thresholds hold for any ``views``); an object's count includes
+    its descendants' (a rack is seen through its boards and boxes). One ray cast per view."""
     traj = sensor.make(scene)
     cam = DepthCamera(scene, Intrinsics.kinect_qvga(), NoiseConfig.ideal())
     ids = scene.ids()
     counts = np.zeros(len(ids) + 1, dtype=np.int64)
     rng = cam.noise
-    for t in np.linspace(0.0, traj.duration, views, endpoint=False):
+    for t in np.linspace(0.0, traj.duration, max(views, 1), endpoint=False):
         pose = traj.camera_pose(float(t))
         rays = cam.rays(pose)
         hits = cam.raycaster.cast(rays, float(t))
         ok = np.isfinite(hits.t_hit) & (hits.t_hit >= rng.min_range) & (hits.t_hit <= rng.max_range)
         counts += np.bincount(hits.object_index[ok].ravel() + 1, minlength=len(counts))
-    return {oid: int(counts[i + 1]) for i, oid in enumerate(ids)}
+    scale = VISIBILITY_VIEWS / max(views, 1)  # fewer views (tests): same scale of counts
+    own = {oid: int(round(counts[i + 1] * scale)) for i, oid in enumerate(ids)}
+    out = dict(own)
+    for o in scene.objects:  # an assembly (a rack) is seen through its parts
+        p = o.parent
+        while p is not None:
+            out[p] += own[o.id]
+            p = scene.get(p).parent
+    return out
 
 
 # --------------------------------------------------------------------------------------------
@@ -452,11 +465,12 @@ def _duration(sensor: SensorSpec, scene: Scene) -> float:
 def make_pairs(
     scenes: dict[str, Scene],
     pairs: Sequence[tuple[str, str]] | None = None,
-    sensor: SensorSpec = SensorSpec(),
+    sensor: SensorSpec = DEFAULT_SENSOR,
     tracked_kinds: Sequence[str] = (ObjectKind.BOX.value,),
     names: Sequence[str] | None = None,
     situations: Sequence[str | None] | None = None,
     sensors: Sequence[SensorSpec | None] | None = None,
+    views: int = VISIBILITY_VIEWS,
 ) -> list[PairSpec]:
     """Pairs with their ground truth; default all ordered pairs of ``scenes``."""
     keys = list(scenes)
@@ -466,7 +480,7 @@ def make_pairs(
     def vis(name: str, sp: SensorSpec) -> dict[str, int]:
         k = (name, sp.key())
         if k not in vis_cache:
-            vis_cache[k] = visible_pixels(scenes[name], sp)
+            vis_cache[k] = visible_pixels(scenes[name], sp, views)
         return vis_cache[k]
 
     out = []
@@ -582,25 +596,58 @@ def _replace(scene: Scene, objs: list[SceneObject]) -> Scene:
     return scene.model_copy(update={"objects": objs})
 
 
+def _overlap(a: Box6, b: Box6, shrink: float = 0.03) -> bool:
+    return all(
+        min(a[i + 3], b[i + 3]) - max(a[i], b[i]) > 2 * shrink for i in range(3)
+    )
+
+
+@dataclass
+class Claims:
+    """Places boxes take in any scenario of a set (shared by the scenarios' editors), so a box
+    added or shifted in one scenario never lands where another scenario has a box: every pair
+    then differs by whole boxes, not by a box swapped for a look-alike in the same spot, and a
+    box is shifted in at most one scenario (two shifts of one box would differ by less than
+    the 10 cm minimum)."""
+
+    places: dict[str, list[Box6]]
+    shifted: set[str]
+
+    @classmethod
+    def of(cls, scene: Scene) -> Claims:
+        return cls({b.id: [object_box(scene, b.id)] for b in scene.of_kind(ObjectKind.BOX)},
+                   set())  # fmt: skip
+
+    def free(self, oid: str, box: Box6) -> bool:
+        return not any(
+            _overlap(box, b) for k, bs in self.places.items() if k != oid for b in bs
+        )
+
+    def take(self, oid: str, box: Box6) -> None:
+        self.places.setdefault(oid, []).append(box)
+
+
 @dataclass
 class _Editor:
     """Applies remove / add / shift edits to a rack scene, keeping every changed box visible
-    to the sensor."""
+    to the sensor and clear of the places other scenarios use (``claims``)."""
 
     scene: Scene
     sensor: SensorSpec
     rng: np.random.Generator
     counters: dict[str, int]  # next box number per layer (shared across scenarios)
     min_px: int
+    claims: Claims
     rack_id: str = "rack-1"
+    views: int = VISIBILITY_VIEWS
 
     def __post_init__(self) -> None:
         self.touched: set[str] = set()
         self.notes: list[str] = []
-        self._px = visible_pixels(self.scene, self.sensor)
+        self._px = visible_pixels(self.scene, self.sensor, self.views)
 
     def _visible(self, scene: Scene, oid: str) -> bool:
-        return visible_pixels(scene, self.sensor).get(oid, 0) >= self.min_px
+        return visible_pixels(scene, self.sensor, self.views).get(oid, 0) >= self.min_px
 
     def _candidates(self) -> list[SceneObject]:
         return [b for ln in rack_lanes(self.scene, self.rack_id) for b in ln.boxes
@@ -620,6 +667,8 @@ class _Editor:
         lanes = {b.id: ln for ln in rack_lanes(self.scene, self.rack_id) for b in ln.boxes}
         opts: list[tuple[SceneObject, int, float]] = []
         for b in self._candidates():
+            if b.id in self.claims.shifted:
+                continue
             back, fwd = lanes[b.id].free_along(b)
             for sign, room in ((-1, back), (1, fwd)):
                 if room >= lo:
@@ -631,9 +680,12 @@ class _Editor:
             x, y, z = b.pose.xyz
             nb = b.model_copy(update={"pose": Pose(xyz=(x, round(y + d, 5), z), rpy=b.pose.rpy)})
             sc = _replace(self.scene, [nb if o.id == b.id else o for o in self.scene.objects])
-            if self._visible(sc, b.id):
+            place = object_box(sc, b.id)
+            if self.claims.free(b.id, place) and self._visible(sc, b.id):
                 self.scene = sc
                 self.touched.add(b.id)
+                self.claims.shifted.add(b.id)
+                self.claims.take(b.id, place)
                 self.notes.append(f"shifted {b.id} ({b.ref}) {d:+.3f} m along its lane")
                 return True
         return False
@@ -663,11 +715,11 @@ class _Editor:
                     w = c.size[1] + _CLEAR
                     if b - a < w:
                         continue
-                    x = a + w / 2
                     half_len = layer.size[1] / 2
                     y = (-half_len + _STOP + 0.02 + c.size[0] / 2 if feed
                          else half_len - _STOP - 0.02 - c.size[0] / 2)  # fmt: skip
-                    opts.append((layer, ctype, x, y))
+                    for x in np.arange(a + w / 2, b - w / 2 + 1e-9, 0.05):
+                        opts.append((layer, ctype, float(x), y))
         for k in self.rng.permutation(len(opts)).tolist():
             layer, ctype, x, y = opts[k]
             n = self.counters.get(layer.id, 1)
@@ -677,8 +729,10 @@ class _Editor:
             x_j = x + float(self.rng.normal(0.0, 0.003))
             box = _new_box(layer, bid, ctype, x_j, y, fill)
             sc = _replace(self.scene, [*self.scene.objects, box])
-            if self._visible(sc, bid):
+            place = object_box(sc, bid)
+            if self.claims.free(bid, place) and self._visible(sc, bid):
                 self.scene = sc
+                self.claims.take(bid, place)
                 self.counters[layer.id] = n + 1
                 self.touched.add(bid)
                 self.notes.append(f"added {bid} ({ctype}) on {layer.id} at x={x_j:+.3f}")
@@ -700,32 +754,35 @@ def _box_counters(scene: Scene) -> dict[str, int]:
 
 
 #: (removed, added, shifted) boxes of scenario 1, 2, ... against scenario 0
-RACK_PLAN: tuple[tuple[int, int, int], ...] = ((1, 1, 1), (2, 0, 1), (1, 2, 1), (3, 1, 0))
+#: (scenario 4 is the heavy-removal one, like the seed's scenario with the emptied rack). An
+#: edit with no free, visible place left is skipped and noted in ``scene_notes``.
+RACK_PLAN: tuple[tuple[int, int, int], ...] = ((1, 1, 1), (2, 0, 1), (1, 2, 1), (3, 0, 0))
 
 
 def rack_scenarios(
     seed: int = 0,
     n: int = 5,
     plan: Sequence[tuple[int, int, int]] = RACK_PLAN,
-    sensor: SensorSpec = SensorSpec(),
+    sensor: SensorSpec = DEFAULT_SENSOR,
     min_visible_px: int = MIN_VISIBLE_PX,
+    views: int = VISIBILITY_VIEWS,
 ) -> tuple[dict[str, Scene], dict[str, list[str]]]:
     """``scenario-0`` = ``lab_rack(seed)``; ``scenario-i`` applies ``plan[i-1]`` (removes,
     adds, shifts; cycled) to it with ``rng([seed, i])``. Returns scenes and edit notes."""
     base = lab_rack(seed)
     base = base.model_copy(update={"name": "scenario-0"})
     scenes = {"scenario-0": base}
-    notes: dict[str, list[str]] = {"scenario-0": ["base: lab_rack(%d)" % seed]}
+    notes: dict[str, list[str]] = {"scenario-0": [f"base: lab_rack({seed})"]}
     counters = _box_counters(base)
+    claims = Claims.of(base)
     for i in range(1, n):
         rem, add, sh = plan[(i - 1) % len(plan)]
-        ed = _Editor(base, sensor, np.random.default_rng([seed, i]), counters, min_visible_px)
-        for _ in range(rem):
-            ed.remove()
-        for _ in range(sh):
-            ed.shift()
-        for _ in range(add):
-            ed.add()
+        ed = _Editor(base, sensor, np.random.default_rng([seed, i]), counters, min_visible_px,
+                     claims, views=views)  # fmt: skip
+        for op, count in (("remove", rem), ("shift", sh), ("add", add)):
+            for _ in range(count):
+                if not getattr(ed, op)():
+                    ed.notes.append(f"could not {op} a box: no free, visible place")
         name = f"scenario-{i}"
         scenes[name] = ed.scene.model_copy(update={"name": name})
         notes[name] = ed.notes
@@ -744,11 +801,13 @@ def rack_protocol(
     n: int = 5,
     plan: Sequence[tuple[int, int, int]] = RACK_PLAN,
     min_visible_px: int = MIN_VISIBLE_PX,
+    views: int = VISIBILITY_VIEWS,
 ) -> ScenarioSet:
-    """The seed's evaluation protocol (5 rack scenarios, all 20 ordered pairs)."""
+    """The seed's evaluation protocol (5 rack scenarios, all 20 ordered pairs). ``views``:
+    renders per visibility check (fewer is faster and coarser)."""
     sensor = SensorSpec(trajectory="arm_sweep")
-    scenes, notes = rack_scenarios(seed, n, plan, sensor, min_visible_px)
-    pairs = make_pairs(scenes, None, sensor, (ObjectKind.BOX.value,))
+    scenes, notes = rack_scenarios(seed, n, plan, sensor, min_visible_px, views)
+    pairs = make_pairs(scenes, None, sensor, (ObjectKind.BOX.value,), views=views)
     return ScenarioSet(
         name="rack-protocol",
         description=(
@@ -804,7 +863,7 @@ def _swap(scene: Scene, new: SceneObject) -> list[SceneObject]:
 
 
 def supermarket_situations(
-    seed: int = 0, min_visible_px: int = MIN_VISIBLE_PX
+    seed: int = 0, min_visible_px: int = MIN_VISIBLE_PX, views: int = VISIBILITY_VIEWS
 ) -> ScenarioSet:
     """Definitions and ground truth of the MISSION row-9 situations (see :data:`SITUATIONS`),
     each a pair ``base -> <situation>``. The base is ``supermarket(seed)`` without its moving
@@ -816,8 +875,8 @@ def supermarket_situations(
     base = _static(full).model_copy(update={"name": "base"})
     racks_view = SensorSpec(trajectory="loop_drive")
     pallet_view = SensorSpec(trajectory="loop_drive", params={"look_yaw_deg": -70.0})
-    px_racks = visible_pixels(base, racks_view)
-    px_pallets = visible_pixels(base, pallet_view)
+    px_racks = visible_pixels(base, racks_view, views)
+    px_pallets = visible_pixels(base, pallet_view, views)
 
     def pick(ids: list[str], px: dict[str, int]) -> str:
         vis = [i for i in ids if px.get(i, 0) >= min_visible_px] or ids
@@ -862,13 +921,15 @@ def supermarket_situations(
 
     # boxes: missing, extra, shifted (visible ones, via the rack editor)
     counters = _box_counters(base)
+    claims = Claims.of(base)
     bid = pick([b for b in boxes if b != empty_id], px_racks)
     scenes["box-missing"] = _with(base, "box-missing", [o for o in base.objects if o.id != bid])
     notes["box-missing"] = [f"removed {bid}"]
     for sit, op in (("extra-box", "add"), ("box-shifted", "shift")):
         done = False
         for rk in rng.permutation(len(racks)).tolist():
-            ed = _Editor(base, racks_view, rng, counters, min_visible_px, rack_id=racks[rk])
+            ed = _Editor(base, racks_view, rng, counters, min_visible_px, claims,
+                         rack_id=racks[rk], views=views)  # fmt: skip
             ed.touched.add(empty_id)
             if getattr(ed, op)():
                 scenes[sit] = _with(ed.scene, sit, list(ed.scene.objects))
@@ -909,7 +970,7 @@ def supermarket_situations(
     pairs = make_pairs(
         scenes, [("base", s_) for s_ in sits], racks_view, SUPERMARKET_KINDS,
         names=[f"base->{s_}" for s_ in sits], situations=sits,
-        sensors=[sensors.get(s_) for s_ in sits],
+        sensors=[sensors.get(s_) for s_ in sits], views=views,
     )  # fmt: skip
     hall = base.meta.get("hall", [14.0, 10.0])
     return ScenarioSet(
@@ -970,6 +1031,7 @@ def open_set(source: str | Path, out_dir: str | Path | None = None, seed: int = 
 __all__ = [
     "BUILTIN_SETS",
     "MATCH_MARGIN",
+    "Claims",
     "MIN_VISIBLE_PX",
     "NEGATIVE",
     "POSITIVE",

@@ -1,0 +1,151 @@
+"""`octodiff eval`: the seed's evaluation protocol on a scenario set (TPR / FPR, ROC curves)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.table import Table
+
+err = Console(stderr=True)
+
+
+def _fail(msg: str) -> typer.Exit:
+    err.print(f"[bold red]error:[/] {msg}")
+    return typer.Exit(2)
+
+
+def _floats(text: str, what: str) -> tuple[float, ...]:
+    try:
+        v = tuple(float(x) for x in text.replace(" ", "").split(",") if x)
+    except ValueError:
+        raise _fail(f"{what} must be comma-separated numbers, got {text!r}") from None
+    if not v:
+        raise _fail(f"{what} is empty")
+    return v
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{v * 100:.1f}"
+
+
+def results_table(res: dict[str, Any]) -> Table:
+    """The TPR / FPR table of a results document, best points marked."""
+    t = Table(title=f"{res['scenario_set']['name']}: {res['scenario_set']['pairs']} pairs, "
+                    f"detector {res['detector'].split(' ')[0]}")  # fmt: skip
+    t.add_column("occ. ratio", justify="right")
+    t.add_column("volume m³", justify="right")
+    for k in ("exc", "mis"):
+        t.add_column(f"{k} TP/FP/TN/FN", justify="right")
+        t.add_column(f"{k} TPR %", justify="right")
+        t.add_column(f"{k} FPR %", justify="right")
+    t.add_column("best")
+    for i, g in enumerate(res["grid"]):
+        row = [f"{g['occupation_ratio'] * 100:g} %", f"{g['min_volume']:g}"]
+        for k in ("exceeding", "missing"):
+            c = g[k]
+            row += [f"{c['tp']}/{c['fp']}/{c['tn']}/{c['fn']}", _pct(c["tpr"]), _pct(c["fpr"])]
+        marks = [k for k in ("joint", "exceeding", "missing")
+                 if res["best"][k]["index"] == i]  # fmt: skip
+        row.append(", ".join(marks))
+        t.add_row(*row, style="bold" if marks else None)
+    return t
+
+
+def summary_table(res: dict[str, Any]) -> Table:
+    """Our best operating points beside the seed's."""
+    t = Table(title="best operating points (max TPR - FPR) vs the seed")
+    for c in ("class", "ours: ratio, volume", "TPR %", "FPR %", "seed: ratio, volume",
+              "seed TPR %", "seed FPR %"):  # fmt: skip
+        t.add_column(c, justify="right" if "%" in c else "left")
+    for k in ("exceeding", "missing"):
+        b, s = res["best"][k], res["seed"][k]
+        t.add_row(
+            k, f"{b['occupation_ratio'] * 100:g} %, {b['min_volume']:g} m³",
+            _pct(b[f"{k}_tpr"]), _pct(b[f"{k}_fpr"]),
+            f"{s['occupation_ratio'] * 100:g} %, {s['min_volume']:g} m³",
+            _pct(s["tpr"]), _pct(s["fpr"]),
+        )  # fmt: skip
+    j = res["best"]["joint"]
+    t.add_row(
+        "joint", f"{j['occupation_ratio'] * 100:g} %, {j['min_volume']:g} m³",
+        f"{_pct(j['exceeding_tpr'])} / {_pct(j['missing_tpr'])}",
+        f"{_pct(j['exceeding_fpr'])} / {_pct(j['missing_fpr'])}", "0 %, 0.001 m³",
+        "88.1 / 87.8", "33.3 / 33.3",
+    )  # fmt: skip
+    return t
+
+
+def eval_command(
+    scenario_set: Annotated[str, typer.Argument(
+        help="a scenario set folder (with set.yaml) or a built-in set: rack-protocol, "
+             "supermarket (generated into OUT/set)")],
+    out: Annotated[Path, typer.Option("--out", "-o", help="output folder: results.json, "
+                                      "roc_exceeding.png, roc_missing.png, maps/ cache")],
+    resolution: Annotated[float, typer.Option(help="map leaf size, m")] = 0.02,
+    frames: Annotated[int, typer.Option(help="frames rendered over each sweep")] = 75,
+    ratios: Annotated[str, typer.Option(help="occupation ratio thresholds (fractions)")]
+    = "0,0.1,0.2",
+    volumes: Annotated[str, typer.Option(help="cluster volume thresholds, m^3")]
+    = "0.0001,0.0005,0.001,0.002,0.004",
+    intrinsics: Annotated[str, typer.Option(help="camera: vga (640x480, the seed's Xtion) "
+                                            "or qvga (320x240, faster)")] = "vga",
+    window: Annotated[int, typer.Option(help="half-width (cells) of the occupation-ratio "
+                                        "neighbourhood; 0: the cell itself")] = 1,
+    detector: Annotated[str, typer.Option(help="auto, real or baseline")] = "auto",
+    margin: Annotated[float | None, typer.Option(help="growth of truth boxes when matching, "
+                                                 "m (default: the set's, 0.05)")] = None,
+    calibration: Annotated[str, typer.Option(help="shared: one camera calibration error "
+                                             "for all recordings (the seed's one robot); "
+                                             "per-scene: a new one per recording")]
+    = "shared",
+    seed: Annotated[int, typer.Option(help="seed of built-in sets and of sensor noise")] = 0,
+    pairs: Annotated[str | None, typer.Option(help="only these pairs (comma-separated "
+                                              "names, e.g. scenario-0->scenario-1)")] = None,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """Run the seed's evaluation protocol: build a map per scene (cached in OUT/maps), detect
+    changes on every pair over the threshold grid, count TP/FP/TN/FN per class, write
+    OUT/results.json and the ROC graphs, and print the TPR/FPR table."""
+    from octodiff.sim_feeds.evaluation import EvalConfig, evaluate, get_detector
+    from octodiff.sim_feeds.scenarios import open_set
+
+    console = Console(width=max(Console().width, 120))
+    try:
+        cfg = EvalConfig(
+            resolution=resolution, frames=frames, ratios=_floats(ratios, "--ratios"),
+            volumes=_floats(volumes, "--volumes"), ratio_window=window, detector=detector,
+            match_margin=margin, calibration=calibration, seed=seed, intrinsics=intrinsics,
+        )  # fmt: skip
+        label, det = get_detector(cfg.detector)
+    except (ValueError, RuntimeError) as e:
+        raise _fail(str(e)) from None
+    t0 = time.perf_counter()
+    try:
+        if not quiet:
+            err.print(f"scenario set {scenario_set} ...")
+        sset = open_set(scenario_set, out, seed=seed)
+        wanted = [p.strip() for p in pairs.split(",")] if pairs else None
+        if wanted:
+            unknown = sorted(set(wanted) - {p.name for p in sset.pairs})
+            if unknown:
+                raise ValueError(f"unknown pairs: {', '.join(unknown)}")
+        with err.status("evaluating", spinner="dots") as st:
+            res = evaluate(
+                sset, out, cfg, det, label,
+                progress=None if quiet else (lambda m: st.update(m)), pairs=wanted,
+            )  # fmt: skip
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        raise _fail(str(e)) from None
+    console.print(results_table(res))
+    console.print(summary_table(res))
+    tm = res["timing"]
+    console.print(
+        f"maps {tm['build_s']:.1f} s, comparisons {tm['compare_s']:.1f} s (mean "
+        f"{tm['compare_ms_mean']:.0f} ms per pair and ratio), total "
+        f"{time.perf_counter() - t0:.1f} s; wrote {out / 'results.json'}, "
+        f"{out / 'roc_exceeding.png'}, {out / 'roc_missing.png'}"
+    )
