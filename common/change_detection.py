@@ -370,12 +370,13 @@ def _leaf_key_bounds(leaves: LeafSet) -> tuple[I64, I64] | None:
 def _leaves_in(m: MapLike, kmin: I64 | None = None, kmax: I64 | None = None) -> LeafSet:
     """The known leaves of ``m`` intersecting the key box [kmin, kmax] (all if None)."""
     if kmin is None or kmax is None:
-        return m.leaves() if isinstance(m, OccupancyMap) else m
+        return m.leaves(ordered=False) if isinstance(m, OccupancyMap) else m
     kmin = np.clip(kmin, 0, MAX_KEY)
     kmax = np.clip(kmax, 0, MAX_KEY)
     res = _resolution(m)
     if isinstance(m, OccupancyMap):
-        return m.leaves((kmin - KEY_OFFSET + 0.5) * res, (kmax - KEY_OFFSET + 0.5) * res)
+        return m.leaves((kmin - KEY_OFFSET + 0.5) * res, (kmax - KEY_OFFSET + 0.5) * res,
+                        ordered=False)
     if len(m) == 0:
         return m
     k = m.keys.astype(np.int64)

@@ -365,10 +365,15 @@ class OccupancyMap:
         return QueryResult(state, val, dep.astype(np.int8))
 
     def leaves(
-        self, box_min: npt.ArrayLike | None = None, box_max: npt.ArrayLike | None = None
+        self,
+        box_min: npt.ArrayLike | None = None,
+        box_max: npt.ArrayLike | None = None,
+        *,
+        ordered: bool = True,
     ) -> LeafSet:
         """Known leaves (pruned as OctoMap would hold them), optionally only those that
-        intersect the axis-aligned box [box_min, box_max] (metres), in Morton order."""
+        intersect the axis-aligned box [box_min, box_max] (metres); in Morton order
+        (OctoMap's depth-first order) unless ``ordered=False``, which skips the sort."""
         kmin = np.zeros(3, dtype=np.int64)
         kmax = np.full(3, MAX_KEY, dtype=np.int64)
         if box_min is not None or box_max is not None:
@@ -384,7 +389,8 @@ class OccupancyMap:
             kmin, kmax = kmin.astype(np.int64), kmax.astype(np.int64)
         b, c = self._blocks, self._coarse
         keys, depth, vals = vs.export_leaves(b.keys, b.ival, self._pool, c.keys, c.fval, kmin, kmax)
-        return LeafSet(self.resolution, keys, depth, vals).sorted()
+        out = LeafSet(self.resolution, keys, depth, vals)
+        return out.sorted() if ordered else out
 
     def leaves_in_box(self, box_min: npt.ArrayLike, box_max: npt.ArrayLike) -> LeafSet:
         """All known leaves that intersect a box, each with its whole size (a pruned leaf
