@@ -79,7 +79,8 @@ def test_counting_rules_on_hand_made_detections() -> None:
 
 
 def test_a_cluster_between_a_changed_and_an_unmoved_box_goes_to_the_change() -> None:
-    truth = [_e("new", "exceeding", (0, 0, 0, 1, 1, 1)), _e("old", "unmoved", (1.02, 0, 0, 2, 1, 1))]
+    truth = [_e("new", "exceeding", (0, 0, 0, 1, 1, 1)),
+             _e("old", "unmoved", (1.02, 0, 0, 2, 1, 1))]  # fmt: skip
     c = score_class(truth, [_d("exceeding", 1.01)], "exceeding", 0.05).counts
     assert (c.tp, c.fp, c.tn) == (1, 0, 1)
 
@@ -105,10 +106,10 @@ def test_best_point_selection() -> None:
     assert best_point(grid, ("exceeding",)) == 3  # J = 0.4, 0.6, 0.5, 0.65
     grid = [_g(0.9, 0.2), _g(0.8, 0.1), _g(0.8, 0.1)]  # equal J: lower FPR, then the first
     assert best_point(grid, ("exceeding",)) == 1
-    grid = [_g(0.9, 0.5, 0.9, 0.0), _g(0.9, 0.1, 0.5, 0.0), _g(0.7, 0.0, 0.2, None)]
+    grid = [_g(0.9, 0.5, 1.0, 0.0), _g(0.9, 0.1, 0.5, 0.0), _g(0.7, 0.0, 0.2, None)]
     assert best_point(grid, ("exceeding",)) == 1
     assert best_point(grid, ("missing",)) == 0
-    assert best_point(grid, ("exceeding", "missing")) == 0  # 0.4 + 0.9 beats 0.8 + 0.5
+    assert best_point(grid, ("exceeding", "missing")) == 0  # 0.4 + 1.0 beats 0.8 + 0.5
     with pytest.raises(ValueError):
         best_point([], ("exceeding",))
 

@@ -313,3 +313,31 @@ def test_prune_leaves_merges_equal_siblings_only() -> None:
     assert len(prune_leaves(mixed)) == 8
     seven = LeafSet(0.1, kids[:7].astype(np.uint16), np.full(7, 16, np.uint8), vals[:7] * 0 - 2)
     assert len(prune_leaves(seven)) == 7
+
+
+@pytest.mark.parametrize("kind", ["grid_aligned", "axis_and_diagonal", "far_and_clipped",
+                                  "half_cell"])
+def test_exact_agreement_on_ray_casting_edge_cases(kind: str) -> None:
+    """Where a DDA is easiest to get subtly wrong: end points and origins on cell borders
+    (tMax ties), rays along axes and diagonals (zero direction components), rays clipped by
+    max range. Same leaves and values as OctoMap."""
+    rng = np.random.default_rng(sum(map(ord, kind)))
+    res, n = 0.05, 400
+    if kind == "grid_aligned":
+        pts = np.round(rng.uniform(-2, 2, (n, 3)) / res) * res
+        origin = np.round(rng.uniform(-0.5, 0.5, 3) / res) * res
+    elif kind == "axis_and_diagonal":
+        d = rng.integers(-3, 4, (n, 3)).astype(float)
+        d[np.all(d == 0, axis=1)] = [1, 0, 0]
+        pts, origin = d * rng.uniform(0.1, 1.0, (n, 1)), np.zeros(3)
+    elif kind == "far_and_clipped":
+        pts, origin = rng.normal(0, 5, (n, 3)), rng.normal(0, 0.3, 3)
+    else:
+        pts = (np.round(rng.uniform(-2, 2, (n, 3)) / res) + 0.5) * res
+        origin = (np.round(rng.uniform(-0.5, 0.5, 3) / res) + 0.5) * res
+    for max_range in (-1.0, 1.0):
+        tree, ours = ref.new_tree(res), OccupancyMap(res)
+        for _ in range(2):
+            ref.insert(tree, pts, origin, max_range)
+            ours.insert_point_cloud(pts, origin, max_range)
+        assert leaf_dict(ours.leaves()) == leaf_dict(ref.tree_leaves(tree))
