@@ -203,7 +203,8 @@ def info(
         return
     t = Table(title=f"{path}  ({d['messages']} messages, {d['duration_s']:.3f} s)")
     for col in ("key", "schema", "count", "rate Hz", "MB"):
-        t.add_column(col, justify="right" if col in ("count", "rate Hz", "MB") else "left")
+        t.add_column(col, justify="right" if col in ("count", "rate Hz", "MB") else "left",
+                     no_wrap=col == "key", min_width=len(col))
     for k, s in stats.items():
         t.add_row(k, s.schema, str(s.count), f"{s.rate_hz:.2f}", f"{s.bytes / 1e6:.2f}")
     Console().print(t)
