@@ -42,7 +42,7 @@ def results_table(res: dict[str, Any]) -> Table:
         t.add_column(f"{k} TP/FP/TN/FN", justify="right")
         t.add_column(f"{k} TPR %", justify="right")
         t.add_column(f"{k} FPR %", justify="right")
-    t.add_column("best")
+    t.add_column("best (max TPR-FPR)")
     for i, g in enumerate(res["grid"]):
         row = [f"{g['occupation_ratio'] * 100:g} %", f"{g['min_volume']:g}"]
         for k in ("exceeding", "missing"):
@@ -50,7 +50,7 @@ def results_table(res: dict[str, Any]) -> Table:
             row += [f"{c['tp']}/{c['fp']}/{c['tn']}/{c['fn']}", _pct(c["tpr"]), _pct(c["fpr"])]
         marks = [k for k in ("joint", "exceeding", "missing")
                  if res["best"][k]["index"] == i]  # fmt: skip
-        row.append(", ".join(marks))
+        row.append("/".join(m[:3] for m in marks))
         t.add_row(*row, style="bold" if marks else None)
     return t
 

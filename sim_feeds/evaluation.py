@@ -787,10 +787,11 @@ def plot_roc(results: dict[str, Any], kind: str, path: str | Path) -> Path:
     ax.set_xlabel("False positive rate  FP / (FP + TN)")
     ax.set_ylabel("True positive rate  TP / (TP + FN)")
     ss = results["scenario_set"]
+    cf = results["config"]
     ax.set_title(f"ROC, {kind} classifier: {ss['name']} ({ss['pairs']} pairs)\n"
-                 f"{results['detector'].split(' ')[0]} detector, "
-                 f"{results['config']['resolution']:g} m, {results['config']['frames']} frames",
-                 fontsize=9)  # fmt: skip
+                 f"{results['detector'].split(' ')[0]} detector, {cf['resolution']:g} m, "
+                 f"{cf['frames']} frames, window {cf['ratio_window']}, "
+                 f"{cf['calibration']} calibration", fontsize=9)  # fmt: skip
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()

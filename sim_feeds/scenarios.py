@@ -1006,7 +1006,7 @@ def builtin_set(name: str, seed: int = 0) -> ScenarioSet:
 def open_set(source: str | Path, out_dir: str | Path | None = None, seed: int = 0) -> ScenarioSet:
     """A scenario set from a folder, or a built-in name (generated, and saved to
     ``out_dir/set`` when given, or loaded from there if it was generated before with the
-    same seed)."""
+    same seed: delete that folder to regenerate)."""
     p = Path(source)
     if (p / SET_FILE).is_file():
         return ScenarioSet.load(p)
