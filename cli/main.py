@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from octodiff.cli import compare_cmd, map_cmd
+from octodiff.cli import compare_cmd, feed_cmd, map_cmd, service_cmd
 
 app = typer.Typer(
     name="octodiff",
@@ -17,6 +17,9 @@ app.add_typer(map_cmd.app, name="map")
 app.add_typer(__import__("octodiff.cli.sim_cmd", fromlist=["app"]).app, name="sim")
 app.command("eval")(__import__("octodiff.cli.eval_cmd", fromlist=["x"]).eval_command)
 app.command("compare")(compare_cmd.compare)
+service_cmd.register(app)  # run, up, router, status, param
+app.command("record")(feed_cmd.record)
+app.command("replay")(feed_cmd.replay)
 
 
 @app.command()

@@ -71,6 +71,7 @@ from octodiff.common.clustering import cluster_cells
 from octodiff.common.leaves import LeafSet
 from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.octree_keys import KEY_OFFSET, MAX_KEY, TREE_DEPTH
+from octodiff.common.registration import Alignment, align_maps, occupied_centres
 from octodiff.common.regions import RegionId, RegionModel, SearchRegion
 from octodiff.common.sensor_model import logodds
 
@@ -82,6 +83,7 @@ __all__ = [
     "compare_maps",
     "compare_regions",
     "detect_changes",
+    "estimate_alignment",
 ]
 
 MapLike: TypeAlias = OccupancyMap | LeafSet
@@ -314,6 +316,33 @@ def _region_scan(
     return n_out
 
 
+@nb.njit(cache=True)
+def _resample(
+    raw_s: np.ndarray, raw_q: np.ndarray, k0t: np.ndarray, rot: np.ndarray, off: np.ndarray,
+    g0: np.ndarray, res: float, out_s: np.ndarray, out_q: np.ndarray,
+) -> None:  # fmt: skip
+    """out[x, y, z] = the target cell holding the point ``rot @ c + off`` (target frame) of
+    the model cell centre ``c`` of grid index (x, y, z) (cell [0, 0, 0] is key ``g0``); the
+    raw target grid's cell [0, 0, 0] is key ``k0t``. Outside it: unknown."""
+    nx, ny, nz = out_s.shape
+    mx, my, mz = raw_s.shape
+    for x in range(nx):
+        cx = (g0[0] + x - KEY_OFFSET + 0.5) * res
+        for y in range(ny):
+            cy = (g0[1] + y - KEY_OFFSET + 0.5) * res
+            for z in range(nz):
+                cz = (g0[2] + z - KEY_OFFSET + 0.5) * res
+                px = rot[0, 0] * cx + rot[0, 1] * cy + rot[0, 2] * cz + off[0]
+                py = rot[1, 0] * cx + rot[1, 1] * cy + rot[1, 2] * cz + off[1]
+                pz = rot[2, 0] * cx + rot[2, 1] * cy + rot[2, 2] * cz + off[2]
+                i = int(math.floor(px / res)) + KEY_OFFSET - k0t[0]
+                j = int(math.floor(py / res)) + KEY_OFFSET - k0t[1]
+                k = int(math.floor(pz / res)) + KEY_OFFSET - k0t[2]
+                if 0 <= i < mx and 0 <= j < my and 0 <= k < mz:
+                    out_s[x, y, z] = raw_s[i, j, k]
+                    out_q[x, y, z] = raw_q[i, j, k]
+
+
 # ---------------------------------------------------------------------- helpers
 def _certainty(log_odds: npt.NDArray[np.float32]) -> F32:
     """q(L) = |2 P(L) - 1| = tanh(|L| / 2)."""
@@ -414,6 +443,35 @@ def _grid(leaves: LeafSet, thr: float, k0: I64, dims: I64) -> tuple[np.ndarray, 
     return gs, gq
 
 
+# ---------------------------------------------------------------------- alignment
+def _mapped_key_box(t: F64, g0: I64, g1: I64, res: float) -> tuple[I64, I64]:
+    """Key box (grown by one cell) holding the image under ``t`` of the key box [g0, g1]."""
+    lo = (g0 - KEY_OFFSET).astype(np.float64) * res
+    hi = (g1 + 1 - KEY_OFFSET).astype(np.float64) * res
+    corners = np.array([[a[0], b[1], c[2]] for a in (lo, hi) for b in (lo, hi)
+                        for c in (lo, hi)])  # fmt: skip
+    mapped = corners @ t[:3, :3].T + t[:3, 3]
+    kmin = np.floor(mapped.min(axis=0) / res).astype(np.int64) + KEY_OFFSET - 1
+    kmax = np.floor(mapped.max(axis=0) / res).astype(np.int64) + KEY_OFFSET + 1
+    return np.clip(kmin, 0, MAX_KEY), np.clip(kmax, 0, MAX_KEY)
+
+
+def estimate_alignment(
+    model: MapLike, target: MapLike, params: ComparisonParams, kmin: I64, kmax: I64,
+    mleaves: LeafSet | None = None, tleaves: LeafSet | None = None,
+) -> Alignment:  # fmt: skip
+    """The rigid model_from_target transform (ICP, see `registration`) from the occupied
+    cells of both maps in the key box [kmin, kmax] grown by ``params.align_margin``."""
+    res = _common_resolution(model, target)
+    lo = (kmin - KEY_OFFSET).astype(np.float64) * res - params.align_margin
+    hi = (kmax + 1 - KEY_OFFSET).astype(np.float64) * res + params.align_margin
+    src_m: MapLike = mleaves if mleaves is not None else model
+    src_t: MapLike = tleaves if tleaves is not None else target
+    pm = occupied_centres(src_m, lo, hi, _threshold(model, params))
+    pt = occupied_centres(src_t, lo, hi, _threshold(target, params))
+    return align_maps(pm, pt, res, max_distance_cells=params.align_max_distance)
+
+
 # ---------------------------------------------------------------------- mode 1
 def compare_maps(
     model: MapLike, target: MapLike, params: ComparisonParams | None = None
@@ -425,10 +483,11 @@ def compare_maps(
     p = params or ComparisonParams()
     res = _common_resolution(model, target)
     w = p.ratio_window
+    am = int(math.ceil(p.align_margin / res)) if p.align else 0
     if p.search_region is not None:
         kmin, kmax = _check_region(p.search_region, res)
-        mleaves = _leaves_in(model, kmin - w, kmax + w)
-        tleaves = _leaves_in(target, kmin - w, kmax + w)
+        mleaves = _leaves_in(model, kmin - w - am, kmax + w + am)
+        tleaves = _leaves_in(target, kmin - w - am, kmax + w + am)
     else:  # the overlap of what both maps know
         mleaves, tleaves = _leaves_in(model), _leaves_in(target)
         mb, tb = _leaf_key_bounds(mleaves), _leaf_key_bounds(tleaves)
@@ -441,19 +500,34 @@ def compare_maps(
         return InconsistentCells.empty(res)
     mthr, tthr = _threshold(model, p), _threshold(target, p)
     ex_thr, mi_thr = p.exceeding_ratio_for("map"), p.missing_ratio_for("map")
+    target_from_model: F64 | None = None
+    if p.align:
+        al = estimate_alignment(model, target, p, kmin, kmax, mleaves, tleaves)
+        if al.applied:
+            target_from_model = np.linalg.inv(al.transform)
     tiles = _tiles(kmin, kmax, TILE_CELLS)
     parts: list[InconsistentCells] = []
     for lo, hi in tiles:
         g0, g1 = lo - w, hi + w
-        if len(tiles) > 1:
+        dims = g1 - g0 + 1
+        if target_from_model is not None:  # the target's cells at the model's cell centres
+            t0, t1 = _mapped_key_box(target_from_model, g0, g1, res)
+            ml, tl = _leaves_in(mleaves, g0, g1), _leaves_in(tleaves, t0, t1)
+        elif len(tiles) > 1:
             ml, tl = _leaves_in(mleaves, g0, g1), _leaves_in(tleaves, g0, g1)
         else:
             ml, tl = mleaves, tleaves
         if len(ml) == 0 or len(tl) == 0:
             continue
-        dims = g1 - g0 + 1
         ms, mq = _grid(ml, mthr, g0, dims)
-        ts, tq = _grid(tl, tthr, g0, dims)
+        if target_from_model is not None:
+            raw_s, raw_q = _grid(tl, tthr, t0, t1 - t0 + 1)
+            ts = np.zeros_like(ms)
+            tq = np.zeros_like(mq)
+            _resample(raw_s, raw_q, t0, np.ascontiguousarray(target_from_model[:3, :3]),
+                      np.ascontiguousarray(target_from_model[:3, 3]), g0, res, ts, tq)
+        else:
+            ts, tq = _grid(tl, tthr, g0, dims)
         ilo = np.full(3, w, dtype=np.int64)
         ihi = ilo + (hi - lo + 1)
         for kind, (src_s, src_q, oth_s, oth_q), thr in (

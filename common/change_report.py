@@ -105,6 +105,22 @@ class ComparisonParams(BaseModel):
         description="regions mode: a region whose known volume is less than this fraction of "
         "its volume is inconclusive and ignored",
     )  # fmt: skip
+    align: bool = Field(
+        True,
+        description="map mode: register the target to the model first (point-to-plane ICP on "
+        "the occupied cells around the search region, see `registration`) and compare in the "
+        "model's frame; removes calibration / odometry offsets of a few cells",
+    )  # fmt: skip
+    align_margin: float = Field(
+        0.1, ge=0.0, allow_inf_nan=False,
+        description="map mode: how far (m) around the search region occupied cells are used "
+        "for the registration (the floor and structure just outside help)",
+    )  # fmt: skip
+    align_max_distance: float = Field(
+        3.0, gt=0.0, le=20.0,
+        description="map mode: ICP correspondence distance in cells (fine pass; the coarse "
+        "pass uses twice this); farther points (changed objects) are outliers",
+    )  # fmt: skip
     cluster_epsilon: float = Field(
         1e-3, gt=0.0, lt=0.5,
         description="adjacency tolerance of clustering, as a fraction of the finest cell size",

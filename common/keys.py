@@ -94,7 +94,7 @@ class TopicSpec:
 #: Message types that later work will add (named here so the table says what goes where).
 PLANNED = frozenset({
     "octodiff.MapDelta", "octodiff.MapSnapshot", "octodiff.ChangeReport",
-    "octodiff.InconsistentCells", "octodiff.ServiceStatus", "octodiff.ParamUpdate",
+    "octodiff.InconsistentCells",
     "octodiff.WorldModelState", "octodiff.WorldModelDelta", "octodiff.WorldModelUpdate",
     "octodiff.WorldModelNotify",
 })
@@ -121,11 +121,15 @@ TOPICS: tuple[TopicSpec, ...] = (
     TopicSpec("changes", "robot", "changes", "pub/sub", "octodiff.ChangeReport",
               "clustering", "worldmodel sync (planner), viewer",
               "clusters: kind, centre, volume, bounding box"),
-    TopicSpec("status", "any", "status", "pub/sub", "octodiff.ServiceStatus",
-              "every service", "monitors, CLI", "health, rates, latencies of a service"),
+    TopicSpec("status", "any", "status", "queryable", "octodiff.ServiceStatus",
+              "every service (also put every `status_interval` s if set)",
+              "monitors, CLI (`octodiff status`)",
+              "counters, latencies of each service of the scope: one reply per service "
+              "(get with consolidation NONE; `?service=NAME` selects one)"),
     TopicSpec("params", "any", "params/{service}", "put + queryable", "octodiff.ParamUpdate",
               "operator, CLI (put); the service (queryable: current values)", "the service",
-              "live parameters (thresholds) of one service"),
+              "live parameters (thresholds) of one service; the queryable answers a "
+              "`ParamState`"),
     TopicSpec("alive", "any", "alive/{service}", "liveliness", "-",
               "every service (liveliness token)", "supervisors, planner",
               "present while the service runs"),

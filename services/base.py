@@ -96,7 +96,7 @@ from octodiff.common.codec import (
     decode,
     encode,
 )
-from octodiff.services.session import ZenohMode, open_session
+from octodiff.services.session import ZenohMode, close, open_session
 
 __all__ = [
     "SERVICES",
@@ -310,7 +310,7 @@ class ServiceSettings(BaseSettings):
     @field_validator("fleet")
     @classmethod
     def _fleet(cls, v: str) -> str:
-        return K.validate_name(v, "fleet")
+        return str(K.validate_name(v, "fleet"))
 
     @field_validator("robot", "name")
     @classmethod
@@ -520,7 +520,7 @@ class Service(Generic[S, P]):
     def _resolve_scope(cls, s: ServiceSettings) -> str:
         robot = s.robot
         if cls.scope_kind == "worldmodel":
-            return K.WORLDMODEL
+            return str(K.WORLDMODEL)
         if cls.scope_kind == "robot":
             if robot is None or robot == K.WORLDMODEL:
                 raise ValueError(f"service {cls.name!r} runs per robot: set `robot`")
@@ -543,7 +543,7 @@ class Service(Generic[S, P]):
         under this service's scope (``"echo/in"`` -> ``octodiff/<fleet>/<scope>/echo/in``)."""
         k = key if key.startswith(K.PREFIX + "/") else \
             f"{K.PREFIX}/{self.settings.fleet}/{self.scope}/{key.strip('/')}"
-        return K.validate_selector(k)
+        return str(K.validate_selector(k))
 
     # ---- hooks ------------------------------------------------------------------------------
 
@@ -641,7 +641,7 @@ class Service(Generic[S, P]):
                 except Exception:
                     pass
             finally:
-                query.drop()
+                cast(Any, query).drop()
             dt = time.perf_counter() - t0
             with self._lock:
                 st.handled += ok
@@ -656,7 +656,7 @@ class Service(Generic[S, P]):
                 with self._lock:
                     st.dropped += 1
                 query.reply_err("busy")
-                query.drop()
+                cast(Any, query).drop()
 
         self._queryables.append(self.session.declare_queryable(k, on_query))
 
@@ -945,7 +945,7 @@ class Service(Generic[S, P]):
         finally:
             if s is not None and self._shared_session is None:
                 try:
-                    s.close()
+                    close(s)
                 except Exception as e:
                     self.log.debug("session close: %s", e)
                 self._session = None

@@ -20,7 +20,15 @@ from typing import Any, Literal, Protocol
 
 import zenoh
 
-__all__ = ["ZenohConfigError", "ZenohMode", "ZenohOptions", "open_session", "zenoh_config"]
+__all__ = [
+    "ZenohConfigError",
+    "ZenohMode",
+    "ZenohOptions",
+    "close",
+    "open_session",
+    "undeclare",
+    "zenoh_config",
+]
 
 ZenohMode = Literal["peer", "client", "router"]
 _MODES = ("peer", "client", "router")
@@ -126,3 +134,14 @@ def open_session(options: ZenohOptions) -> zenoh.Session:
     :class:`ZenohConfigError` for a bad configuration, ``zenoh.ZError`` if it cannot open
     (a client that cannot reach its router with a finite ``connect/timeout_ms``)."""
     return zenoh.open(config_from(options))
+
+
+def undeclare(entity: Any) -> None:
+    """``entity.undeclare()`` (a subscriber, queryable, publisher, token, listener)."""
+    entity.undeclare()
+
+
+def close(session: Any) -> None:
+    """``session.close()`` (the Zenoh stubs leave these untyped; these wrappers keep
+    ``mypy --strict`` quiet about it)."""
+    session.close()

@@ -10,6 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import octodiff.common.messages  # noqa: F401  (registers the sensor message types)
+import octodiff.services.base  # noqa: F401  (registers ServiceStatus, ParamUpdate)
 from octodiff.common import keys as K
 from octodiff.common.codec import message_types
 
@@ -185,7 +186,8 @@ def test_topic_messages_are_registered_or_planned() -> None:
     sensor = {t.name: t.message for t in K.TOPICS if t.message in registered}
     assert sensor == {"camera/depth": "octodiff.DepthImage", "camera/color":
                       "octodiff.ColorImage", "cloud": "octodiff.PointCloud",
-                      "tf": "octodiff.TFMessage"}
+                      "tf": "octodiff.TFMessage", "status": "octodiff.ServiceStatus",
+                      "params": "octodiff.ParamUpdate"}
 
 
 def test_docs_in_sync() -> None:

@@ -1,0 +1,16 @@
+# The planner / World Model server: runs the site router (deploy/zenoh/router.json5, listening
+# on tcp/0.0.0.0:7447) and its fleet-wide services as clients of it (deploy/zenoh/server.json5).
+#   octodiff up server
+#   octodiff up server --threads   # router and services in one process, one session
+description: site router + fleet-wide services (worldmodel scope)
+fleet: site1
+robot: worldmodel
+zenoh_config: ../zenoh/server.json5
+router:
+  config: ../zenoh/router.json5
+  listen: [tcp/0.0.0.0:7447]
+restart: {policy: on-failure, initial_backoff: 0.5, max_backoff: 30, stable_after: 10}
+services:
+  # Will list: worldmodel (scene graph, merges robot updates, publishes deltas), viz (Rerun
+  # bridge of the fleet). Only the demo exists now.
+  - echo
