@@ -28,6 +28,19 @@ class Intrinsics(BaseModel):
     def kinect_qvga(cls) -> Intrinsics:
         return cls(width=320, height=240, fx=262.5, fy=262.5, cx=159.5, cy=119.5)
 
+    @classmethod
+    def xtion_vga(cls) -> Intrinsics:
+        """ASUS Xtion PRO (the seed's camera) depth at 640x480: fx = fy = 570.3, 58.6 deg
+        horizontal FOV (OpenNI's default for PrimeSense sensors)."""
+        return cls(width=640, height=480, fx=570.3, fy=570.3, cx=319.5, cy=239.5)
+
+    @classmethod
+    def xtion_qvga(cls) -> Intrinsics:
+        return cls(width=320, height=240, fx=285.15, fy=285.15, cx=159.5, cy=119.5)
+
+    def horizontal_fov_deg(self) -> float:
+        return float(np.degrees(2 * np.arctan2(self.width / 2, self.fx)))
+
     def matrix(self) -> npt.NDArray[np.float64]:
         return np.array([[self.fx, 0, self.cx], [0, self.fy, self.cy], [0, 0, 1]], dtype=np.float64)
 

@@ -362,3 +362,14 @@ def test_view_culling_of_moving_objects_is_exact() -> None:
         dyn = {i for i, oid in enumerate(rc.object_ids) if scene.is_dynamic(oid)}
         seen += int(np.isin(full.object_index, list(dyn)).sum())
     assert seen > 0  # people / the other robot were actually in view sometimes
+
+
+def test_intrinsics_presets_fields_of_view() -> None:
+    from octodiff.common.camera import Intrinsics
+
+    assert abs(Intrinsics.xtion_vga().horizontal_fov_deg() - 58.6) < 0.2
+    assert abs(Intrinsics.kinect_vga().horizontal_fov_deg() - 62.7) < 0.2
+    for vga, qvga in [(Intrinsics.kinect_vga(), Intrinsics.kinect_qvga()),
+                      (Intrinsics.xtion_vga(), Intrinsics.xtion_qvga())]:
+        assert (qvga.width, qvga.height) == (320, 240)
+        assert abs(vga.horizontal_fov_deg() - qvga.horizontal_fov_deg()) < 0.2
