@@ -1,7 +1,7 @@
 """`octodiff compare`: change detection between a model and a target map.
 
     octodiff compare --model MODEL --target TARGET [--search-region X0,Y0,Z0,X1,Y1,Z1]
-                     [--exceeding-ratio R] [--missing-ratio R] [--min-volume V]
+                     [--exceeding-ratio R] [--missing-ratio R] [--min-volume V] [--ratio-window W]
                      [--format json|table]
 
 MODEL is a map (``.bt``/``.ot``: mode 1, map vs map) or a regions file (``.yaml``/``.yml``/
@@ -52,7 +52,12 @@ def compare(
         "--missing-ratio", help="missing if the other side's occupation ratio is below this "
         "(default 0.1)")] = None,
     min_volume: Annotated[float | None, typer.Option(
-        "--min-volume", help="drop clusters smaller than this, m^3 (default 0)")] = None,
+        "--min-volume", help="drop clusters smaller than this, m^3 (default: 0.001 in map "
+        "mode, 0 in regions mode)")] = None,
+    ratio_window: Annotated[int | None, typer.Option(
+        "--ratio-window", help="map mode: half-width in cells of the neighbourhood the other "
+        "map's occupation ratio is taken over (default 1; 0: the seed's per-cell test)")]
+    = None,
     format: Annotated[str, typer.Option("--format", help="json or table")] = "json",
 ) -> None:
     """Detect exceeding (new) and missing (removed) objects between a model and a target."""
@@ -73,7 +78,7 @@ def compare(
             raise _fail(f"--search-region must be six numbers XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX, "
                         f"got {search_region!r}") from None
     for name, value in (("exceeding_ratio", exceeding_ratio), ("missing_ratio", missing_ratio),
-                        ("min_volume", min_volume)):
+                        ("min_volume", min_volume), ("ratio_window", ratio_window)):
         if value is not None:
             fields[name] = value
     try:

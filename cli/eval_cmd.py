@@ -99,9 +99,10 @@ def eval_command(
     margin: Annotated[float | None, typer.Option(help="growth of truth boxes when matching, "
                                                  "m (default: the set's, 0.05)")] = None,
     calibration: Annotated[str, typer.Option(help="shared: one camera calibration error "
-                                             "for all recordings (the seed's one robot); "
-                                             "per-scene: a new one per recording")]
-    = "shared",
+                                             "for all recordings (the seed's one robot, "
+                                             "easier); per-scene: a new one per recording "
+                                             "(realistic, the default)")]
+    = "per-scene",
     seed: Annotated[int, typer.Option(help="seed of built-in sets and of sensor noise")] = 0,
     pairs: Annotated[str | None, typer.Option(help="only these pairs (comma-separated "
                                               "names, e.g. scenario-0->scenario-1)")] = None,
@@ -142,6 +143,14 @@ def eval_command(
         raise _fail(str(e)) from None
     console.print(results_table(res))
     console.print(summary_table(res))
+    d = res.get("defaults")
+    if d:
+        console.print(
+            "[bold]default ComparisonParams[/] (octodiff compare): "
+            + ", ".join(f"{k} TP/FP/TN/FN {d[k]['tp']}/{d[k]['fp']}/{d[k]['tn']}/{d[k]['fn']} "
+                        f"TPR {_pct(d[k]['tpr'])} % FPR {_pct(d[k]['fpr'])} %"
+                        for k in ("exceeding", "missing"))  # fmt: skip
+        )
     tm = res["timing"]
     console.print(
         f"maps {tm['build_s']:.1f} s, comparisons {tm['compare_s']:.1f} s (mean "

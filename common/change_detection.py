@@ -66,13 +66,14 @@ from octodiff.common.change_report import (
     ChangeReport,
     ComparisonParams,
     ComparisonResult,
+    Mode,
 )
 from octodiff.common.clustering import cluster_cells
 from octodiff.common.leaves import LeafSet
 from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.octree_keys import KEY_OFFSET, MAX_KEY, TREE_DEPTH
-from octodiff.common.registration import Alignment, align_maps, occupied_centres
 from octodiff.common.regions import RegionId, RegionModel, SearchRegion
+from octodiff.common.registration import Alignment, align_maps, occupied_centres
 from octodiff.common.sensor_model import logodds
 
 __all__ = [
@@ -504,7 +505,7 @@ def compare_maps(
     if p.align:
         al = estimate_alignment(model, target, p, kmin, kmax, mleaves, tleaves)
         if al.applied:
-            target_from_model = np.linalg.inv(al.transform)
+            target_from_model = np.asarray(np.linalg.inv(al.transform), dtype=np.float64)
     tiles = _tiles(kmin, kmax, TILE_CELLS)
     parts: list[InconsistentCells] = []
     for lo, hi in tiles:
@@ -649,12 +650,14 @@ def cluster_changes(
     p = params or ComparisonParams()
     if len(cells) == 0:
         return []
+    mode: Mode = "regions" if len(cells.region_ids) else "map"
     nr = len(cells.region_ids) + 1
     group = cells.kind.astype(np.int64) * nr + (cells.region.astype(np.int64) + 1)
     cl = cluster_cells(
         cells.box_min, cells.box_max, volume=cells.volume, confidence=cells.confidence,
-        cells=cells.cells, group=group, min_volume=p.min_volume,
-        eps=p.cluster_epsilon * cells.resolution,
+        cells=cells.cells, group=group, min_volume=p.min_volume_for(mode),
+        eps=p.cluster_epsilon * cells.resolution, neck_ratio=p.neck_ratio_for(mode),
+        min_thickness=p.min_thickness_for(mode) * cells.resolution, cell=cells.resolution,
     )  # fmt: skip
     order = np.lexsort((-cl.volume, cl.group // nr))
     out = []

@@ -54,6 +54,12 @@ class ChangeKind(enum.StrEnum):
         return ChangeKind.EXCEEDING if int(code) == 0 else ChangeKind.MISSING
 
 
+# Map-mode defaults of the false-alarm filters (docs/quality.md: chosen on the rack protocol).
+MAP_MIN_VOLUME = 0.001
+MAP_NECK_RATIO = 0.25
+MAP_MIN_THICKNESS = 1.2
+
+
 class ComparisonParams(BaseModel):
     """Thresholds of both comparison modes.
 
@@ -69,7 +75,7 @@ class ComparisonParams(BaseModel):
       occupied cell; small noise is left to ``min_volume``), an ``occupied`` region is *missing*
       if the ratio is ``< missing_ratio`` (default 0.1).
 
-    ``None`` for a ratio means the mode's default above.
+    ``None`` for a ratio or a filter means the mode's default (see each field).
     """
 
     model_config = ConfigDict(frozen=True, extra="forbid")
@@ -80,17 +86,18 @@ class ComparisonParams(BaseModel):
     missing_ratio: float | None = Field(
         None, ge=0.0, le=1.0, description="None: 0.1 in both modes"
     )
-    min_volume: float = Field(
-        0.0, ge=0.0, allow_inf_nan=False,
-        description="clusters with less volume (m^3) are dropped; 0 keeps all (the seed's best "
-        "ROC point used 0.001 m^3 on its rack maps)",
+    min_volume: float | None = Field(
+        None, ge=0.0, allow_inf_nan=False,
+        description="clusters with less volume (m^3) are dropped; 0 keeps all. None: 0.001 "
+        "m^3 in map mode (the seed's best ROC point, 125 cells of 2 cm; see "
+        "docs/quality.md), 0 in regions mode (a region states what should be there)",
     )  # fmt: skip
     search_region: SearchRegion | None = Field(
         None, description="only cells whose centre lies in this box are checked; None: the "
         "overlap of the two maps' known bounds (map mode), the regions file's (regions mode)",
     )  # fmt: skip
     ratio_window: int = Field(
-        0, ge=0, le=3,
+        1, ge=0, le=3,
         description="map mode: half-width in cells of the neighbourhood the other map's "
         "occupation ratio is taken over (0: the cell itself). 1 tolerates one-cell "
         "misregistration but also excuses the layer of a new object touching old ones",
@@ -106,10 +113,12 @@ class ComparisonParams(BaseModel):
         "its volume is inconclusive and ignored",
     )  # fmt: skip
     align: bool = Field(
-        True,
+        False,
         description="map mode: register the target to the model first (point-to-plane ICP on "
         "the occupied cells around the search region, see `registration`) and compare in the "
-        "model's frame; removes calibration / odometry offsets of a few cells",
+        "model's frame; removes calibration / odometry offsets of a few cells. Off by default: "
+        "~80 ms per rack comparison, and the window + thickness filters already absorb the "
+        "offsets of the rack protocol (see docs/quality.md)",
     )  # fmt: skip
     align_margin: float = Field(
         0.1, ge=0.0, allow_inf_nan=False,
@@ -120,6 +129,21 @@ class ComparisonParams(BaseModel):
         3.0, gt=0.0, le=20.0,
         description="map mode: ICP correspondence distance in cells (fine pass; the coarse "
         "pass uses twice this); farther points (changed objects) are outliers",
+    )  # fmt: skip
+    neck_ratio: float | None = Field(
+        None, ge=0.0, lt=1.0,
+        description="split a cluster where a one-cell slice of it (along x, y or z) holds at "
+        "most this fraction of the fullest slices on both sides (a thin neck: two objects "
+        "touching through a few noisy cells), each part holding min_volume; 0: no splitting. "
+        "None: 0.25 in map mode, 0 "
+        "in regions mode",
+    )  # fmt: skip
+    min_thickness: float | None = Field(
+        None, ge=0.0, le=10.0,
+        description="drop clusters thinner than this many cells (sqrt(12 * smallest variance "
+        "of their cell centres)): one-layer sheets are a surface seen in both maps one cell "
+        "apart (grazing boards, residual misalignment, a board uncovered), not an object; 0: "
+        "keep all. None: 1.2 in map mode, 0 in regions mode",
     )  # fmt: skip
     cluster_epsilon: float = Field(
         1e-3, gt=0.0, lt=0.5,
@@ -135,6 +159,21 @@ class ComparisonParams(BaseModel):
         if self.missing_ratio is not None:
             return self.missing_ratio
         return MAP_MISSING_RATIO if mode == "map" else REGION_MISSING_RATIO
+
+    def min_volume_for(self, mode: Mode) -> float:
+        if self.min_volume is not None:
+            return self.min_volume
+        return MAP_MIN_VOLUME if mode == "map" else 0.0
+
+    def neck_ratio_for(self, mode: Mode) -> float:
+        if self.neck_ratio is not None:
+            return self.neck_ratio
+        return MAP_NECK_RATIO if mode == "map" else 0.0
+
+    def min_thickness_for(self, mode: Mode) -> float:
+        if self.min_thickness is not None:
+            return self.min_thickness
+        return MAP_MIN_THICKNESS if mode == "map" else 0.0
 
 
 CONTRACT_FIELDS = (

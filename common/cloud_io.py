@@ -51,6 +51,7 @@ from typing import Any, Literal, TypeAlias
 
 import numpy as np
 import numpy.typing as npt
+
 from octodiff.common.camera import Intrinsics, depth_to_points
 
 PathLike: TypeAlias = str | os.PathLike[str]

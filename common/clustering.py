@@ -23,13 +23,14 @@ Clusters with less than ``min_volume`` are dropped.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numba as nb
 import numpy as np
 import numpy.typing as npt
 
-__all__ = ["Clusters", "cluster_cells", "cluster_labels"]
+__all__ = ["Clusters", "cluster_cells", "cluster_labels", "cluster_thickness", "split_necks"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -334,6 +335,82 @@ def cluster_labels(
     )
 
 
+def split_necks(
+    center: F64, labels: I64, cell: float, *, neck_ratio: float, min_cells: int,
+    max_splits: int = 8,
+) -> I64:  # fmt: skip
+    """Split clusters joined by a thin neck: along each axis, the number of cells per slice
+    (one cell thick) of a cluster; a slice holding at most ``neck_ratio`` times the fuller of
+    the two sides' fullest slices (the smaller of those two maxima), with at least
+    ``min_cells`` cells on each side, is a neck, and the cluster is cut there (the neck slice
+    goes to the side it touches more). Two boxes in adjacent lanes touching through a few
+    noisy cells become two clusters; a box's L-shaped skin (front + top) has no dip on either
+    side and stays whole. Repeated on the parts up to ``max_splits`` times per input
+    cluster. Returns new labels (-1 stays -1)."""
+    labels = labels.copy()
+    if labels.size == 0 or neck_ratio <= 0:
+        return labels
+    nxt = int(labels.max()) + 1
+    counts = np.bincount(labels[labels >= 0])
+    work = [int(c) for c in np.flatnonzero(counts >= 2 * min_cells)]
+    budget = {c: max_splits for c in work}
+    while work:
+        c = work.pop()
+        idx = np.flatnonzero(labels == c)
+        k = np.floor(center[idx] / cell).astype(np.int64)
+        best: tuple[float, int, int] | None = None  # (ratio, axis, slice)
+        for a in range(3):
+            q = k[:, a] - k[:, a].min()
+            prof = np.bincount(q)
+            if prof.size < 3:
+                continue
+            left_max = np.maximum.accumulate(prof)
+            right_max = np.maximum.accumulate(prof[::-1])[::-1]
+            left_n = np.cumsum(prof)
+            right_n = left_n[-1] - left_n + prof
+            i = np.arange(1, prof.size - 1)
+            ref = np.minimum(left_max[i - 1], right_max[i + 1]).astype(np.float64)
+            ok = (left_n[i - 1] >= min_cells) & (right_n[i + 1] >= min_cells) & (ref > 0)
+            r = np.where(ok, prof[i] / np.maximum(ref, 1), np.inf)
+            j = int(np.argmin(r))
+            if r[j] <= neck_ratio and (best is None or r[j] < best[0]):
+                best = (float(r[j]), a, int(i[j] + k[:, a].min()))
+        if best is None:
+            continue
+        _, a, sl = best
+        side = k[:, a] > sl  # the neck slice stays with the lower side
+        labels[idx[side]] = nxt
+        budget[nxt] = budget[c] - 1
+        budget[c] -= 1
+        for part in (c, nxt):
+            if budget[part] > 0 and int((labels == part).sum()) >= 2 * min_cells:
+                work.append(part)
+        nxt += 1
+    return labels
+
+
+def cluster_thickness(center: F64, labels: I64, k: int) -> F64:
+    """Per cluster (``k`` of them): its thickness, sqrt(12 * the smallest eigenvalue of the
+    covariance of its box centres) (the thickness of a uniform slab with that spread; 0 for
+    one box or a flat layer)."""
+    ok = labels >= 0
+    lab, c = labels[ok], center[ok]
+    n = np.bincount(lab, minlength=k).astype(np.float64)
+    if k == 0:
+        return np.zeros(0)
+    s1 = np.stack([np.bincount(lab, c[:, a], minlength=k) for a in range(3)], axis=1)
+    mean = s1 / np.maximum(n, 1)[:, None]
+    d = c - mean[lab]
+    cov = np.empty((k, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            v = np.bincount(lab, d[:, a] * d[:, b], minlength=k) / np.maximum(n, 1)
+            cov[:, a, b] = v
+            cov[:, b, a] = v
+    ev = np.linalg.eigvalsh(cov)[:, 0]
+    return np.asarray(np.sqrt(12.0 * np.maximum(ev, 0.0)), dtype=np.float64)
+
+
 def cluster_cells(
     box_min: npt.ArrayLike,
     box_max: npt.ArrayLike,
@@ -344,13 +421,20 @@ def cluster_cells(
     group: npt.ArrayLike | None = None,
     min_volume: float = 0.0,
     eps: float | None = None,
+    neck_ratio: float = 0.0,
+    min_thickness: float = 0.0,
+    cell: float | None = None,
 ) -> Clusters:
     """Cluster boxes (N x 3 min and max corners, metres) by touching / overlapping.
 
     ``volume`` overrides a box's volume (default: the product of its edges; e.g. a yawed
     region reported through its axis-aligned bounds), ``confidence`` (default 1) is averaged
     weighted by volume, ``cells`` (default 1) is summed. Clusters with volume < ``min_volume``
-    are dropped (their boxes get label -1); the rest are renumbered in order."""
+    are dropped (their boxes get label -1); the rest are renumbered in order.
+
+    ``neck_ratio`` > 0 splits clusters at thin necks (`split_necks`, slices of ``cell`` m,
+    default the smallest box edge; each part must hold ``min_volume``); ``min_thickness``
+    > 0 (m) drops clusters thinner than that (`cluster_thickness`): one-layer sheets."""
     lo, hi = _boxes(box_min, box_max)
     n = lo.shape[0]
     vol = _per_box(volume, n, np.nan, np.float64, "volume").astype(np.float64)
@@ -360,9 +444,20 @@ def cluster_cells(
     ncell = _per_box(cells, n, 1, np.int64, "cells").astype(np.int64)
     grp = _per_box(group, n, 0, np.int64, "group").astype(np.int64)
     labels = cluster_labels(lo, hi, group=grp, eps=eps)
+    centre = 0.5 * (lo + hi)
+    if n and (neck_ratio > 0 or min_thickness > 0):
+        ext = (hi - lo).max(axis=1)
+        step = float(cell) if cell else float(ext[ext > 0].min()) if (ext > 0).any() else 1.0
+    if n and neck_ratio > 0:
+        mc = max(int(math.ceil(min_volume / step**3 * (1 - 1e-9))), 1)
+        labels = split_necks(centre, labels, step, neck_ratio=neck_ratio, min_cells=mc)
+        _, labels = np.unique(labels, return_inverse=True)
+        labels = labels.astype(np.int64)
     k = int(labels.max()) + 1 if n else 0
     v, c, bmin, bmax, count, cl, cf, g = _stats(labels, k, lo, hi, vol, conf, ncell, grp)
     keep = v >= min_volume * (1.0 - 1e-9)  # box volumes carry float rounding
+    if n and min_thickness > 0:
+        keep &= cluster_thickness(centre, labels, k) >= min_thickness
     if not keep.all():
         new = np.cumsum(keep) - 1
         labels = np.where(keep[labels], new[labels], -1) if n else labels

@@ -467,7 +467,9 @@ class OccupancyMap:
         leaves = self.to_leaves()
         if Path(path).suffix == ".bt":
             sm = self.sensor_model
-            leaves = prune_leaves(max_likelihood(leaves, sm.lo_threshold, sm.lo_min, sm.lo_max))
+            leaves = prune_leaves(
+                max_likelihood(leaves, float(sm.lo_threshold), float(sm.lo_min), float(sm.lo_max))
+            )
         save_octomap(leaves, path, occupancy_threshold=float(self.sensor_model.lo_threshold))
 
     @classmethod

@@ -23,6 +23,7 @@ from typing import Any, Literal
 import numba as nb
 import numpy as np
 import numpy.typing as npt
+
 from octodiff.common.leaves import LeafSet
 from octodiff.common.octree_keys import (
     TREE_DEPTH,

@@ -129,6 +129,8 @@ class DetectorParams:
     min_volume: float = 0.0
     search_region: Box6 | None = None
     ratio_window: int = 1
+    neck_ratio: float | None = None  # None: the detector's default
+    min_thickness: float | None = None
 
 
 Detector = Callable[[OccupancyMap, OccupancyMap, DetectorParams], list[DetectedChange]]
@@ -156,12 +158,31 @@ def real_detector(
             SearchRegion.model_validate(list(p.search_region)) if p.search_region else None
         ),
         ratio_window=p.ratio_window,
+        neck_ratio=p.neck_ratio,
+        min_thickness=p.min_thickness,
     )
     res = detect_changes(model, target, cp)
     return [
         DetectedChange(str(c.kind.value), _t3(c.center), _t3(c.bbox_min), _t3(c.bbox_max),
                        float(c.volume))  # fmt: skip
         for c in res.changes
+    ]
+
+
+def default_detections(
+    model: OccupancyMap, target: OccupancyMap, search_region: Box6 | None = None
+) -> list[DetectedChange]:
+    """The real detector at its default `ComparisonParams` (only the search region set)."""
+    from octodiff.common.change_detection import detect_changes
+    from octodiff.common.change_report import ComparisonParams
+    from octodiff.common.regions import SearchRegion
+
+    cp = ComparisonParams(search_region=(
+        SearchRegion.model_validate(list(search_region)) if search_region else None))
+    return [
+        DetectedChange(str(c.kind.value), _t3(c.center), _t3(c.bbox_min), _t3(c.bbox_max),
+                       float(c.volume))  # fmt: skip
+        for c in detect_changes(model, target, cp).changes
     ]
 
 
@@ -505,7 +526,7 @@ class EvalConfig(BaseModel):
     noise: bool = True
     pose_error: bool = True
     calibration: Literal["shared", "per-scene"] = Field(
-        default="shared",
+        default="per-scene",
         description="shared: one hand-eye calibration error for every recording (one robot, "
         "as in the seed); per-scene: a new one per recording (camera remounted)",
     )  # fmt: skip
@@ -638,7 +659,7 @@ def evaluate(
 
     # 2. detections per (pair, ratio), all volumes; volume filter per grid point
     region: Box6 | None = sset.search_region
-    dets: dict[tuple[str, float], list[DetectedChange]] = {}
+    dets: dict[tuple[str, float, float], list[DetectedChange]] = {}
     compare_ms: list[float] = []
     t0 = time.perf_counter()
     for p in plist:
@@ -646,11 +667,15 @@ def evaluate(
         mm, tm = maps[(p.model, sp.key())], maps[(p.target, sp.key())]
         for r in cfg.ratios:
             say(f"compare {p.name} ratio {r:g}")
-            dp = DetectorParams(occupation_ratio=r, min_volume=0.0, search_region=region,
-                                ratio_window=cfg.ratio_window)  # fmt: skip
-            t1 = time.perf_counter()
-            dets[(p.name, r)] = detector(mm, tm, dp)
-            compare_ms.append((time.perf_counter() - t1) * 1e3)
+            # every volume threshold is its own detector run: a detector may use min_volume
+            # for more than the final filter (the real one splits clusters into parts of at
+            # least min_volume)
+            for v in cfg.volumes:
+                dp = DetectorParams(occupation_ratio=r, min_volume=v, search_region=region,
+                                    ratio_window=cfg.ratio_window)  # fmt: skip
+                t1 = time.perf_counter()
+                dets[(p.name, r, v)] = detector(mm, tm, dp)
+                compare_ms.append((time.perf_counter() - t1) * 1e3)
     compare_s = time.perf_counter() - t0
 
     # 3. counts
@@ -661,13 +686,25 @@ def evaluate(
             tot = {k: ClassCounts() for k in KINDS}
             gi = len(grid)
             for p in plist:
-                d = filter_volume(dets[(p.name, r)], v)
+                d = filter_volume(dets[(p.name, r, v)], v)
                 sc = {k: score_class(p.truth, d, k, margin, min_px) for k in KINDS}
                 per_pair[(p.name, gi)] = sc
                 for k in KINDS:
                     tot[k].add(sc[k].counts)
             grid.append({"occupation_ratio": r, "min_volume": v,
                          **{k: tot[k].as_dict() for k in KINDS}})  # fmt: skip
+
+    # 3b. the real detector at its default ComparisonParams (what `octodiff compare` uses)
+    defaults: dict[str, Any] | None = None
+    if label.startswith("real"):
+        tot_d = {k: ClassCounts() for k in KINDS}
+        for p in plist:
+            sp = sset.sensor_for(p)
+            d = default_detections(maps[(p.model, sp.key())], maps[(p.target, sp.key())],
+                                   region)  # fmt: skip
+            for k in KINDS:
+                tot_d[k].add(score_class(p.truth, d, k, margin, min_px).counts)
+        defaults = {k: tot_d[k].as_dict() for k in KINDS}
 
     best: dict[str, Any] = {}
     for name, kinds in (("exceeding", ("exceeding",)), ("missing", ("missing",)),
@@ -695,7 +732,8 @@ def evaluate(
                                          "unobservable")},
             "at_joint_best": {k: {**sc[k].counts.as_dict(), "detected": sc[k].detected,
                                   "flagged": sc[k].flagged} for k in KINDS},
-            "clusters": {f"{r:g}": len(dets[(p.name, r)]) for r in cfg.ratios},
+            "clusters": {f"{r:g}": len(dets[(p.name, r, min(cfg.volumes))])
+                         for r in cfg.ratios},
         })  # fmt: skip
 
     results: dict[str, Any] = {
@@ -720,6 +758,7 @@ def evaluate(
         "grid": grid,
         "best": best,
         "seed": SEED_RESULT,
+        "defaults": defaults,
         "pairs": pairs_out,
         "timing": {
             "build_s": round(build_s, 3),
@@ -817,6 +856,7 @@ __all__ = [
     "best_point",
     "build_map",
     "cached_map",
+    "default_detections",
     "evaluate",
     "filter_volume",
     "get_detector",

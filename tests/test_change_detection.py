@@ -20,6 +20,15 @@ from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.octomap_io import CLAMPING_MAX_LOG_ODDS, CLAMPING_MIN_LOG_ODDS
 from octodiff.common.octree_keys import KEY_OFFSET, TREE_DEPTH
 
+# The seed's plain per-cell comparison: these tests check the comparison itself on toy maps,
+# so the false-alarm filters (window, min volume, neck split, thickness; their defaults are
+# tuned on realistic maps, see test_detection_quality.py) are off.
+PLAIN = {"ratio_window": 0, "min_volume": 0.0, "neck_ratio": 0.0, "min_thickness": 0.0}
+
+
+def plain(**kw: object) -> ComparisonParams:
+    return ComparisonParams(**{**PLAIN, **kw})  # type: ignore[arg-type]
+
 RES = 0.05
 OCC = CLAMPING_MAX_LOG_ODDS
 FREE = CLAMPING_MIN_LOG_ODDS
@@ -90,7 +99,7 @@ def scene_pair() -> tuple[np.ndarray, np.ndarray]:
 def test_added_box_is_exceeding_with_right_centre_and_volume() -> None:
     m, t = room(), room()
     t[20:26, 4:8, 1:4] = OCC_S
-    res = detect_changes(pruned(cells(m)), pruned(cells(t)))
+    res = detect_changes(pruned(cells(m)), pruned(cells(t)), plain())
     assert len(res.changes) == 1
     c = res.changes[0]
     assert c.kind is ChangeKind.EXCEEDING and c.region is None
@@ -106,7 +115,8 @@ def test_added_box_is_exceeding_with_right_centre_and_volume() -> None:
 def test_removed_box_is_missing() -> None:
     m, t = room(), room()
     m[4:9, 20:25, 1:6] = OCC_S
-    res = detect_changes(OccupancyMap.from_leaves(cells(m)), OccupancyMap.from_leaves(cells(t)))
+    res = detect_changes(OccupancyMap.from_leaves(cells(m)), OccupancyMap.from_leaves(cells(t)),
+                         plain())
     assert [c.kind for c in res.changes] == [ChangeKind.MISSING]
     c = res.changes[0]
     np.testing.assert_allclose(c.center, box_center((4, 20, 1), (9, 25, 6)), atol=RES)
@@ -117,7 +127,7 @@ def test_both_directions_at_once_and_never_merged() -> None:
     m, t = room(), room()
     m[10:14, 10:14, 1:5] = OCC_S  # the box moved by 4 cells in x: touching footprints
     t[14:18, 10:14, 1:5] = OCC_S
-    res = detect_changes(cells(m), cells(t))
+    res = detect_changes(cells(m), cells(t), plain())
     kinds = sorted(c.kind.value for c in res.changes)
     assert kinds == ["exceeding", "missing"]
     for c in res.changes:
@@ -127,25 +137,25 @@ def test_both_directions_at_once_and_never_merged() -> None:
 def test_unchanged_map_gives_no_changes() -> None:
     m, _ = scene_pair()
     ls = cells(m)
-    assert len(compare_maps(ls, ls)) == 0
-    assert len(compare_maps(pruned(ls), ls)) == 0
-    assert detect_changes(OccupancyMap.from_leaves(ls), pruned(ls)).changes == []
+    assert len(compare_maps(ls, ls, plain())) == 0
+    assert len(compare_maps(pruned(ls), ls, plain())) == 0
+    assert detect_changes(OccupancyMap.from_leaves(ls), pruned(ls), plain()).changes == []
 
 
 def test_unknown_on_either_side_gives_nothing() -> None:
     m, t = room(), room()
     t[20:26, 4:8, 1:4] = OCC_S  # added, but the model never saw that space
     m[18:28, 2:10, 1:6] = 0
-    assert detect_changes(cells(m), cells(t)).changes == []
+    assert detect_changes(cells(m), cells(t), plain()).changes == []
     m, t = room(), room()
     m[4:9, 20:25, 1:6] = OCC_S  # removed, but the target never saw that space
     t[3:10, 19:26, 1:7] = 0
-    assert detect_changes(cells(m), cells(t)).changes == []
+    assert detect_changes(cells(m), cells(t), plain()).changes == []
     # ...and half of it unknown: only the observed half is reported
     m, t = room(), room()
     m[4:9, 20:25, 1:6] = OCC_S
     t[4:9, 20:25, 3:6] = 0
-    (c,) = detect_changes(cells(m), cells(t)).changes
+    (c,) = detect_changes(cells(m), cells(t), plain()).changes
     assert c.kind is ChangeKind.MISSING and c.cells == 5 * 5 * 2
 
 
@@ -155,20 +165,20 @@ def test_pruned_and_unpruned_copies_give_identical_answers() -> None:
     mp, tp = pruned(mc), pruned(tc)
     assert len(mp) < len(mc) / 4 and (mp.depth < 14).any()  # really pruned, incl. 8^3 leaves
     assert set(map(tuple, expand(mp).keys.tolist())) == set(map(tuple, mc.keys.tolist()))
-    ref = compare_maps(mc, tc)
+    ref = compare_maps(mc, tc, plain())
     assert {int(k) for k in ref.kind} == {0, 1}
     variants = [(mp, tc), (mc, tp), (mp, tp), (expand(mp), expand(tp)),
                 (OccupancyMap.from_leaves(mc), OccupancyMap.from_leaves(tp))]
     for model, target in variants:
-        got = compare_maps(model, target)
+        got = compare_maps(model, target, plain())
         assert cell_set(got) == cell_set(ref)
         assert [as_tuple(r) for r in cluster_changes(got)] == \
             [as_tuple(r) for r in cluster_changes(ref)]
     # the roles swapped: every exceeding becomes missing and vice versa
-    swapped = compare_maps(tp, mp)
+    swapped = compare_maps(tp, mp, plain())
     assert cell_set(swapped) == {(1 - k, x, y, z) for k, x, y, z in cell_set(ref)}
     # with a neighbourhood window too
-    p = ComparisonParams(ratio_window=1)
+    p = plain(ratio_window=1)
     assert cell_set(compare_maps(mp, tp, p)) == cell_set(compare_maps(mc, tc, p))
     reports = cluster_changes(ref)
     assert sorted((r.kind.value, r.cells) for r in reports) == [
@@ -184,7 +194,7 @@ def test_thresholds_change_results_as_documented() -> None:
     t[2:5, 2:5, 5:8] = OCC_S  # and a floating 3^3 box appeared
 
     def sizes(**kw: float) -> list[int]:  # cluster volumes in cells
-        got = detect_changes(cells(m), cells(t), ComparisonParams(**kw))  # type: ignore[arg-type]
+        got = detect_changes(cells(m), cells(t), plain(**kw))
         return sorted(round(c.volume / RES**3) for c in got.changes)
 
     # window 0: the ratio of a cell is 0 or 1, so every threshold in (0, 1] is the same...
@@ -205,39 +215,39 @@ def test_thresholds_change_results_as_documented() -> None:
     # missing_ratio: a removed box is missing for any threshold > 0, never for 0
     m2 = room()
     m2[4:9, 20:25, 1:6] = OCC_S
-    assert len(detect_changes(cells(m2), cells(room())).changes) == 1
-    none = detect_changes(cells(m2), cells(room()), ComparisonParams(missing_ratio=0.0))
+    assert len(detect_changes(cells(m2), cells(room()), plain()).changes) == 1
+    none = detect_changes(cells(m2), cells(room()), plain(missing_ratio=0.0))
     assert none.changes == []
 
 
 def test_search_region_excludes_a_change_outside_it() -> None:
     m, t = scene_pair()
-    everything = detect_changes(cells(m), cells(t))
+    everything = detect_changes(cells(m), cells(t), plain())
     assert len(everything.changes) == 4
     # only the box added on the floor at x 1.0..1.3, y 0.2..0.4
-    p = ComparisonParams(search_region=[0.9, 0.1, 0.0, 1.4, 0.5, 0.3])
+    p = plain(search_region=[0.9, 0.1, 0.0, 1.4, 0.5, 0.3])
     (c,) = detect_changes(cells(m), cells(t), p).changes
     assert c.kind is ChangeKind.EXCEEDING and c.cells == 72
     # a region cutting the box in half reports the half whose cell centres are inside
-    p = ComparisonParams(search_region=[0.9, 0.1, 0.0, 1.15, 0.5, 0.3])
+    p = plain(search_region=[0.9, 0.1, 0.0, 1.15, 0.5, 0.3])
     (c,) = detect_changes(cells(m), cells(t), p).changes
     assert c.cells == 3 * 4 * 3 and c.bbox_max[0] == pytest.approx(1.15)
     # a region with nothing in it: no changes, no error
-    p = ComparisonParams(search_region=[-5, -5, -5, -4, -4, -4])
+    p = plain(search_region=[-5, -5, -5, -4, -4, -4])
     assert detect_changes(cells(m), cells(t), p).changes == []
 
 
 def test_bad_inputs_raise_clear_errors() -> None:
     m, t = scene_pair()
     with pytest.raises(ValueError, match="empty search region"):
-        ComparisonParams(search_region=[0, 0, 0, 1, 0, 1])
+        plain(search_region=[0, 0, 0, 1, 0, 1])
     # valid box, but no cell centre inside it (thinner than a cell, between two centres)
-    p = ComparisonParams(search_region=[0.0, 0.0, 0.0, 0.01, 1.0, 1.0])
+    p = plain(search_region=[0.0, 0.0, 0.0, 0.01, 1.0, 1.0])
     with pytest.raises(ValueError, match="empty search region"):
         compare_maps(cells(m), cells(t), p)
     other = LeafSet(0.1, cells(t).keys, cells(t).depth, cells(t).log_odds)
     with pytest.raises(ValueError, match="resolutions differ: model 0.05 m, target 0.1 m"):
-        compare_maps(cells(m), other)
+        compare_maps(cells(m), other, plain())
     with pytest.raises(ValueError):
         ComparisonParams(exceeding_ratio=1.5)
     with pytest.raises(ValueError, match="extra"):
@@ -248,9 +258,9 @@ def test_large_region_is_tiled_with_the_same_answer(monkeypatch: pytest.MonkeyPa
     from octodiff.common import change_detection as cd
 
     m, t = scene_pair()
-    ref = compare_maps(pruned(cells(m)), pruned(cells(t)), ComparisonParams(ratio_window=1))
+    ref = compare_maps(pruned(cells(m)), pruned(cells(t)), plain(ratio_window=1))
     monkeypatch.setattr(cd, "TILE_CELLS", 1000)
-    got = compare_maps(pruned(cells(m)), pruned(cells(t)), ComparisonParams(ratio_window=1))
+    got = compare_maps(pruned(cells(m)), pruned(cells(t)), plain(ratio_window=1))
     assert cell_set(got) == cell_set(ref)
     np.testing.assert_allclose(np.sort(got.confidence), np.sort(ref.confidence), rtol=1e-6)
 
@@ -305,7 +315,7 @@ def _our_map(box: tuple[np.ndarray, np.ndarray] | None) -> OccupancyMap:
 def test_same_change_found_on_octomaps_own_bt_maps(tmp_path: Path) -> None:
     model = OccupancyMap.load(_octomap_bt(tmp_path / "model.bt", None))
     target = OccupancyMap.load(_octomap_bt(tmp_path / "target.bt", BOX))
-    p = ComparisonParams(min_volume=5 * RES**3)
+    p = plain(min_volume=5 * RES**3)
     res = detect_changes(model, target, p)
     exceeding = [c for c in res.changes if c.kind is ChangeKind.EXCEEDING]
     assert len(exceeding) == 1

@@ -12,6 +12,7 @@ import numpy as np
 import numpy.typing as npt
 import open3d as o3d
 import pytest
+
 from octodiff.common.camera import Intrinsics
 from octodiff.common.cloud_io import (
     TUM_INTRINSICS,

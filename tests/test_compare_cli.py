@@ -65,8 +65,10 @@ def _run(*args: str) -> tuple[int, str, str]:
 
 
 def test_json_contract_map_vs_map(maps: dict[str, Path]) -> None:
+    # --ratio-window 0: the seed's per-cell test, so the whole added box counts (the default
+    # window of 1 excuses the box's layer that touches the floor)
     code, out, err = _run("--model", str(maps["model"]), "--target", str(maps["target"]),
-                          "--format", "json")
+                          "--format", "json", "--ratio-window", "0")
     assert code == 0, err
     doc = json.loads(out)  # exactly one JSON object, nothing else on stdout
     assert list(doc) == ["changes", "elapsed_ms"]
@@ -84,6 +86,9 @@ def test_json_contract_map_vs_map(maps: dict[str, Path]) -> None:
     assert ex["center"] == pytest.approx([1.15, 0.3, 0.125]) and ex["cells"] == 72
     assert mi["center"] == pytest.approx([0.325, 1.125, 0.175]) and mi["cells"] == 125
     assert ex["volume"] == pytest.approx(72 * RES**3)
+    code, out, _ = _run("--model", str(maps["model"]), "--target", str(maps["target"]))
+    ex1 = json.loads(out)["changes"][0]  # default window 1: the floor layer is excused
+    assert ex1["cells"] == 48 and ex1["center"] == pytest.approx([1.15, 0.3, 0.15])
 
 
 def test_json_contract_regions_vs_map(maps: dict[str, Path]) -> None:

@@ -179,7 +179,8 @@ def test_real_detector_agrees_with_the_baseline(ratio: float) -> None:
     old = [(4, 4, 4)]
     model = _map(old + _cube(1, 1, 1))
     target = _map(old + [(5, 4, 4), (6, 4, 4)] + _cube(8, 8, 1))
-    p = DetectorParams(ratio, 0.0, None, 1)
+    # the baseline is the plain diff: compare with the shape filters off
+    p = DetectorParams(ratio, 0.0, None, 1, neck_ratio=0.0, min_thickness=0.0)
 
     def key(ds: list[DetectedChange]) -> list[tuple[str, float, tuple[float, ...]]]:
         return sorted((d.kind, round(d.volume, 9), tuple(np.round(d.center, 6))) for d in ds)

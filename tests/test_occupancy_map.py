@@ -304,7 +304,8 @@ def test_prune_leaves_merges_equal_siblings_only() -> None:
 
     base = np.array([32768, 32768, 32768], dtype=np.uint16)
     kids = np.array([base + [x, y, z] for z in (0, 1) for y in (0, 1) for x in (0, 1)])
-    same = LeafSet(0.1, kids.astype(np.uint16), np.full(8, 16, np.uint8), np.full(8, -2.0, np.float32))
+    same = LeafSet(0.1, kids.astype(np.uint16), np.full(8, 16, np.uint8),
+                   np.full(8, -2.0, np.float32))
     p = prune_leaves(same)
     assert len(p) == 1 and p.depth[0] == 15 and p.keys[0].tolist() == base.tolist()
     vals = np.full(8, -2.0, np.float32)

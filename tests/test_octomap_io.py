@@ -10,8 +10,8 @@ from typing import Any
 import numpy as np
 import numpy.typing as npt
 import pytest
+
 from octodiff.common.leaves import LeafSet
-from octodiff.common.octree_keys import keys_to_morton, morton_to_keys
 from octodiff.common.octomap_io import (
     CLAMPING_MAX_LOG_ODDS,
     CLAMPING_MIN_LOG_ODDS,
@@ -22,6 +22,7 @@ from octodiff.common.octomap_io import (
     write_bt,
     write_ot,
 )
+from octodiff.common.octree_keys import keys_to_morton, morton_to_keys
 
 octomap = pytest.importorskip("octomap")
 
