@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import sys
 import time
@@ -185,6 +186,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=3)
     ap.add_argument("--resolutions", default="0.02,0.05")
     ap.add_argument("--json", type=Path, help="also write the rows here")
+    ap.add_argument("--markdown", type=Path, help="also write a markdown table here")
     a = ap.parse_args()
     sets = {
         "rack": rack_frames(a.frames),
@@ -192,12 +194,29 @@ def main() -> None:
         "kinect": kinect_frames(),
     }
     rows: list[dict[str, object]] = []
+    load_before = os.getloadavg()
     print(f"{'scene':8s} {'res':>5s} {'impl':20s} {'per frame':>12s}")
     for res in (float(r) for r in a.resolutions.split(",")):
         for name, frames in sets.items():
             run(name, frames, res, min(a.octomap_frames, len(frames)), a.repeats, rows)
     if a.json:
         a.json.write_text(json.dumps(rows, indent=1))
+    if a.markdown:
+        a.markdown.write_text(markdown(rows, a, load_before, os.getloadavg()))
+
+
+def markdown(rows, args, load_before, load_after):  # type: ignore[no-untyped-def]
+    head = (f"`bench/mapping.py --frames {args.frames} --octomap-frames {args.octomap_frames} "
+            f"--repeats {args.repeats}`, {time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, "
+            f"load average {load_before[0]:.2f} before / {load_after[0]:.2f} after.\n\n")
+    lines = ["| scene | res m | implementation | ms / frame | points / s | x OctoMap | "
+             "agreement with OctoMap % | map + scratch MB |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        ag = "" if r["agreement_vs_octomap"] is None else f"{r['agreement_vs_octomap']:.3f}"
+        mem = "" if r["map_memory_mb"] is None else f"{r['map_memory_mb']:.2f}"
+        lines.append(f"| {r['scene']} | {r['resolution']} | {r['impl']} | {r['ms_per_frame']} | "
+                     f"{r['points_per_s']:,} | {r['speedup_vs_octomap']} | {ag} | {mem} |")
+    return head + "\n".join(lines) + "\n"
 
 
 if __name__ == "__main__":

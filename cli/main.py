@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import typer
 
-from octodiff.cli import compare_cmd, feed_cmd, map_cmd, service_cmd
+from octodiff.cli import compare_cmd, demo_cmd, feed_cmd, map_cmd, service_cmd
 
 app = typer.Typer(
     name="octodiff",
@@ -20,6 +20,7 @@ app.command("compare")(compare_cmd.compare)
 service_cmd.register(app)  # run, up, router, status, param
 app.command("record")(feed_cmd.record)
 app.command("replay")(feed_cmd.replay)
+app.command("demo")(demo_cmd.demo)
 
 
 @app.command()

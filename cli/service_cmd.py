@@ -254,9 +254,10 @@ def status(
     from rich.table import Table
 
     t = Table(title=f"fleet {fleet_name}: {len(rows)} service(s)")
-    for col in ("scope", "service", "state", "pid", "uptime s", "received", "published",
-                "dropped", "decode err", "handler err", "params rev"):
-        t.add_column(col, justify="left" if col in ("scope", "service", "state") else "right")
+    for col in ("scope", "service", "state", "pid", "up s", "recv", "pub", "drop", "bad",
+                "errors", "rev"):
+        t.add_column(col, justify="left" if col in ("scope", "service", "state") else "right",
+                     no_wrap=True)
     for d in rows:
         if "received" not in d:
             t.add_row(d["scope"], d["service"], d["state"], *([""] * 8))
@@ -265,7 +266,10 @@ def status(
                   str(d["received"]), str(d["published"]), str(d["dropped"]),
                   str(d["decode_errors"]), str(d["handler_errors"]),
                   str(d["param_revision"]))
-    Console().print(t)
+    Console(width=None if sys.stdout.isatty() else 160).print(t)
+    typer.echo("recv/pub: messages in/out; drop: evicted from a full queue; bad: refused "
+               "(oversize, undecodable); errors: handler exceptions; rev: params revision",
+               err=True)
 
 
 def _param_states(session: zenoh.Session, selector: str, timeout: float
@@ -396,7 +400,7 @@ def param_get(
     for s in states:
         for k, v in s.values.items():
             t.add_row(s.service, k, json.dumps(v))
-    Console().print(t)
+    Console(width=None if sys.stdout.isatty() else 160).print(t)
 
 
 def register(app: typer.Typer) -> None:

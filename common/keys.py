@@ -93,9 +93,6 @@ class TopicSpec:
 
 #: Message types that later work will add (named here so the table says what goes where).
 PLANNED = frozenset({
-    "octodiff.MapDelta", "octodiff.MapSnapshot", "octodiff.ChangeReport",
-    "octodiff.InconsistentCells",
-    "octodiff.WorldModelState", "octodiff.WorldModelDelta", "octodiff.WorldModelUpdate",
     "octodiff.WorldModelNotify",
 })
 
@@ -112,15 +109,24 @@ TOPICS: tuple[TopicSpec, ...] = (
     TopicSpec("tf", "robot", "tf", "pub/sub", "octodiff.TFMessage",
               "robot state (arm, odometry), sim / replay", "ingest",
               "time-stamped transforms world -> base -> mount -> camera"),
+    TopicSpec("scan/depth", "robot", "scan/depth", "pub/sub", "octodiff.PosedDepth",
+              "ingest", "mapper, viewer",
+              "depth frame with its world-from-camera pose at its stamp (for the mapper)"),
+    TopicSpec("scan/cloud", "robot", "scan/cloud", "pub/sub", "octodiff.PointCloud",
+              "ingest", "mapper, viewer",
+              "posed cloud for the mapper: world frame, finite points, sensor origin set"),
     TopicSpec("map/delta", "robot", "map/delta", "pub/sub", "octodiff.MapDelta",
-              "mapping", "compare, viewer", "leaves changed by the last integrated scans"),
+              "mapper", "comparator, viewer",
+              "leaves of the 8^3 blocks changed since the previous delta"),
     TopicSpec("map/full", "robot", "map/full", "queryable", "octodiff.MapSnapshot",
-              "mapping", "compare, tools, viewer", "the whole occupancy map on request"),
+              "mapper", "comparator, tools, viewer",
+              "the whole occupancy map as `.bt` bytes on request (`?bbox=x0,y0,z0,x1,y1,z1`: "
+              "the leaves in a box)"),
     TopicSpec("cells", "robot", "cells", "pub/sub", "octodiff.InconsistentCells",
-              "compare", "clustering, viewer", "exceeding / missing leaves of one cycle"),
-    TopicSpec("changes", "robot", "changes", "pub/sub", "octodiff.ChangeReport",
-              "clustering", "worldmodel sync (planner), viewer",
-              "clusters: kind, centre, volume, bounding box"),
+              "comparator", "clusterer, viewer", "exceeding / missing cells of one cycle"),
+    TopicSpec("changes", "robot", "changes", "pub/sub", "octodiff.ChangeReports",
+              "clusterer", "worldmodel (planner), viewer",
+              "clusters of one cycle: kind, centre, volume, bounding box"),
     TopicSpec("status", "any", "status", "queryable", "octodiff.ServiceStatus",
               "every service (also put every `status_interval` s if set)",
               "monitors, CLI (`octodiff status`)",
@@ -137,7 +143,8 @@ TOPICS: tuple[TopicSpec, ...] = (
               "octodiff.WorldModelState", "planner", "robots (at mission start)",
               "full scene graph, with its version"),
     TopicSpec("worldmodel/delta", "worldmodel", "delta", "pub/sub", "octodiff.WorldModelDelta",
-              "planner", "robots", "merged partial update of the changed region"),
+              "planner (worldmodel service)", "robots (replicas), viewer",
+              "updates from one revision to the next (a gap: query the state)"),
     TopicSpec("worldmodel/updates", "worldmodel", "updates", "pub/sub",
               "octodiff.WorldModelUpdate", "robots (worldmodel sync)", "planner",
               "proposed partial updates from one robot"),
@@ -260,6 +267,14 @@ class RobotKeys:
     @property
     def tf(self) -> str:
         return self._k("tf")
+
+    @property
+    def scan_depth(self) -> str:
+        return self._k("scan/depth")
+
+    @property
+    def scan_cloud(self) -> str:
+        return self._k("scan/cloud")
 
     @property
     def map_delta(self) -> str:

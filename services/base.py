@@ -96,7 +96,7 @@ from octodiff.common.codec import (
     decode,
     encode,
 )
-from octodiff.services.session import ZenohMode, close, open_session
+from octodiff.services.session import CallbackThreads, ZenohMode, close, open_session
 
 __all__ = [
     "SERVICES",
@@ -331,11 +331,16 @@ class ServiceSettings(BaseSettings):
     @classmethod
     def load(cls, config_file: str | Path | None = None, /, **overrides: Any) -> Self:
         """Settings from ``config_file`` (YAML/JSON), the environment and ``overrides``
-        (``None`` values are ignored, so CLI options that were not given do not count)."""
+        (``None`` values are ignored, so CLI options that were not given do not count;
+        ``params`` / ``zenoh_overrides`` mappings are merged with the file's)."""
         data = read_settings_file(config_file) if config_file is not None else {}
+        given = {k: v for k, v in overrides.items() if v is not None}
+        for k in ("params", "zenoh_overrides"):  # mappings merge, the override's keys win
+            if isinstance(given.get(k), Mapping) and isinstance(data.get(k), Mapping):
+                given[k] = {**data[k], **given[k]}
         token = _FILE_DATA.set(data)
         try:
-            return cls(**{k: v for k, v in overrides.items() if v is not None})
+            return cls(**given)
         finally:
             _FILE_DATA.reset(token)
 
@@ -500,6 +505,7 @@ class Service(Generic[S, P]):
         self._query_stats: list[_Stats] = []
         self._control_subs: list[Any] = []
         self._token: Any = None
+        self._cb_threads = CallbackThreads()
         self._logged: set[str] = set()
         self._metrics: dict[str, float] = {}
         self._state: Literal["starting", "running", "stopping"] = "starting"
@@ -598,18 +604,23 @@ class Service(Generic[S, P]):
         with self._inbox.cond:
             self._inbox.subs.append(sub)
         self._subs.append(sub)
-        sub.zsub = self.session.declare_subscriber(k, on_sample)
+        sub.zsub = self._cb_threads.declare(self.session.declare_subscriber, k, on_sample)
 
     def publish(self, key: str, message: Message) -> None:
         """Encode ``message`` and put it on ``key`` (relative keys are under the scope)."""
         k = self.resolve_key(key)
         data = encode(message, max_bytes=self.settings.max_message_bytes)
         pub = self._publisher(k)
-        pub.put(data)
-        with self._lock:
+        with self._lock:  # counted first: whoever receives it sees the count
             st = self._out[k]
             st.published += 1
             st.last_at = time.time()
+        try:
+            pub.put(data)
+        except Exception:
+            with self._lock:
+                st.published -= 1
+            raise
 
     def declare_publisher(self, key: str) -> None:
         """Declare the publisher of ``key`` now rather than at the first :meth:`publish` (lets
@@ -658,7 +669,8 @@ class Service(Generic[S, P]):
                 query.reply_err("busy")
                 cast(Any, query).drop()
 
-        self._queryables.append(self.session.declare_queryable(k, on_query))
+        self._queryables.append(
+            self._cb_threads.declare(self.session.declare_queryable, k, on_query))
 
     def every(self, period: float, fn: Callable[[], None]) -> None:
         """Call ``fn()`` in the service thread every ``period`` seconds (first call one period
@@ -813,9 +825,11 @@ class Service(Generic[S, P]):
         s = self._session
         self._instance_id = f"{s.zid()}-{os.getpid()}"
         pk = self.keys.params(self.instance_name)
-        self._control_subs.append(s.declare_subscriber(pk, self._on_param_sample))
-        self._queryables.append(s.declare_queryable(pk, self._on_param_query))
-        self._queryables.append(s.declare_queryable(self.keys.status, self._on_status_query))
+        declare = self._cb_threads.declare
+        self._control_subs.append(declare(s.declare_subscriber, pk, self._on_param_sample))
+        self._queryables.append(declare(s.declare_queryable, pk, self._on_param_query))
+        self._queryables.append(declare(s.declare_queryable, self.keys.status,
+                                        self._on_status_query))
         self._in_setup = True
         try:
             self.setup()
@@ -949,6 +963,8 @@ class Service(Generic[S, P]):
                 except Exception as e:
                     self.log.debug("session close: %s", e)
                 self._session = None
+            if not self._cb_threads.join(2.0):
+                self.log.warning("Zenoh callback threads still running after stop")
             self.stopped.set()
             self.log.info("%s stopped", self.instance_name)
 

@@ -59,7 +59,14 @@ from octodiff.services.base import (
     ServiceThread,
     service_class,
 )
-from octodiff.services.session import ZenohMode, close, open_session, undeclare, zenoh_config
+from octodiff.services.session import (
+    CallbackThreads,
+    ZenohMode,
+    close,
+    open_session,
+    undeclare,
+    zenoh_config,
+)
 
 __all__ = [
     "Profile",
@@ -231,12 +238,14 @@ def run_router(config_file: str | Path | None = None, *, listen: Sequence[str] =
         events.put((ev.kind == zenoh.SampleKind.PUT, str(ev.transport.zid),
                     str(ev.transport.whatami).lower()))
 
+    cb = CallbackThreads()
     with stop_on_signals(stop):
         session = zenoh.open(cfg)
         try:
             endpoints = cfg.get_json("listen/endpoints")
             say(f"router {session.zid()} listening on {endpoints}")
-            listener = session.info.declare_transport_events_listener(on_event, history=True)
+            listener = cb.declare(session.info.declare_transport_events_listener, on_event,
+                                  history=True)
             peers: dict[str, str] = {}
             try:
                 while not stop.is_set():
@@ -254,6 +263,7 @@ def run_router(config_file: str | Path | None = None, *, listen: Sequence[str] =
                 undeclare(listener)
         finally:
             close(session)
+        cb.join(2.0)
     say("router stopped")
     return 0
 
@@ -328,7 +338,14 @@ class Profile(BaseModel):
         return dict(self.model_extra or {})
 
     def service_settings(self, spec: ServiceSpec) -> dict[str, Any]:
-        return {**self.common, **spec.settings}
+        """The profile's common settings with the service's own on top (``params`` and
+        ``zenoh_overrides`` merged key by key)."""
+        out = {**self.common, **spec.settings}
+        for k in ("params", "zenoh_overrides"):
+            a, b = self.common.get(k), spec.settings.get(k)
+            if isinstance(a, dict) and isinstance(b, dict):
+                out[k] = {**a, **b}
+        return out
 
 
 def _resolve_paths(data: dict[str, Any], base: Path) -> None:

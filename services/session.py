@@ -14,13 +14,16 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Mapping, Sequence
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, Literal, Protocol
+from typing import Any, Literal, Protocol, TypeVar
 
 import zenoh
 
 __all__ = [
+    "CallbackThreads",
     "ZenohConfigError",
     "ZenohMode",
     "ZenohOptions",
@@ -145,3 +148,41 @@ def close(session: Any) -> None:
     """``session.close()`` (the Zenoh stubs leave these untyped; these wrappers keep
     ``mypy --strict`` quiet about it)."""
     session.close()
+
+
+T = TypeVar("T")
+_DECLARE_LOCK = threading.Lock()
+
+
+class CallbackThreads:
+    """The Python threads Zenoh runs callbacks on, so a clean stop can wait for them.
+
+    zenoh-python runs each Python callback (subscriber, queryable, listener) on a Python
+    thread of its own (named ``...(pyo3-closure)``) that ends a moment *after* the entity is
+    undeclared. If the interpreter finalises while one is still ending, the process aborts
+    (``FATAL: exception not rethrown``, SIGABRT: measured here, about one exit in ten when the
+    session lived in a worker thread). :meth:`declare` records the threads a declaration
+    starts; :meth:`join` waits for them after the undeclares."""
+
+    def __init__(self) -> None:
+        self._threads: list[threading.Thread] = []
+
+    def declare(self, fn: Callable[..., T], *args: Any, **kwargs: Any) -> T:
+        """``fn(*args, **kwargs)`` (a ``declare_*`` call), remembering the callback threads
+        it started (declarations in this process are serialised so none is mistaken)."""
+        with _DECLARE_LOCK:
+            before = {id(t) for t in threading.enumerate()}
+            out = fn(*args, **kwargs)
+            self._threads += [t for t in threading.enumerate()
+                              if id(t) not in before and "pyo3-closure" in t.name]
+        return out
+
+    def join(self, timeout: float = 2.0) -> bool:
+        """Wait (at most ``timeout`` s in all) for the recorded threads; True if all ended."""
+        deadline = time.monotonic() + timeout
+        me = threading.current_thread()
+        for t in self._threads:
+            if t is not me:
+                t.join(max(0.0, deadline - time.monotonic()))
+        self._threads = [t for t in self._threads if t.is_alive()]
+        return not self._threads

@@ -9,7 +9,10 @@ import zenoh
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import octodiff.common.change_messages  # noqa: F401  (registers ChangeReports, ...)
+import octodiff.common.map_messages  # noqa: F401  (registers MapDelta, ...)
 import octodiff.common.messages  # noqa: F401  (registers the sensor message types)
+import octodiff.common.worldmodel_messages  # noqa: F401  (registers WorldModelState, ...)
 import octodiff.services.base  # noqa: F401  (registers ServiceStatus, ParamUpdate)
 from octodiff.common import keys as K
 from octodiff.common.codec import message_types
@@ -187,7 +190,13 @@ def test_topic_messages_are_registered_or_planned() -> None:
     assert sensor == {"camera/depth": "octodiff.DepthImage", "camera/color":
                       "octodiff.ColorImage", "cloud": "octodiff.PointCloud",
                       "tf": "octodiff.TFMessage", "status": "octodiff.ServiceStatus",
-                      "params": "octodiff.ParamUpdate"}
+                      "params": "octodiff.ParamUpdate", "scan/depth": "octodiff.PosedDepth",
+                      "scan/cloud": "octodiff.PointCloud", "map/delta": "octodiff.MapDelta",
+                      "map/full": "octodiff.MapSnapshot", "cells": "octodiff.InconsistentCells",
+                      "changes": "octodiff.ChangeReports",
+                      "worldmodel/state": "octodiff.WorldModelState",
+                      "worldmodel/delta": "octodiff.WorldModelDelta",
+                      "worldmodel/updates": "octodiff.WorldModelUpdate"}
 
 
 def test_docs_in_sync() -> None:

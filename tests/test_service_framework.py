@@ -179,7 +179,7 @@ def test_echo_round_trip_and_counters(echo: tuple[EchoService, zenoh.Session, Co
     for m in sent:
         put(s, inp, encode(m))
     assert out.take(5) == sent  # decoded equal, in order
-    st = wait_for(lambda: (x := one_status(s, svc)).published == 5 and x)
+    st = wait_for(lambda: (x := one_status(s, svc)).keys[0].handled == 5 and x)
     assert (st.fleet, st.scope, st.service, st.kind, st.state) == (
         svc.settings.fleet, "r1", "echo", "echo", "running")
     assert st.pid == os.getpid() and st.uptime >= 0
@@ -213,7 +213,7 @@ def test_malformed_payloads_counted_and_dropped(
         put(s, inp, b)
     put(s, inp, encode(EchoText(text="still alive", seq=7)))
     assert out.take(1) == [EchoText(text="still alive", seq=7)]
-    st = wait_for(lambda: (x := one_status(s, svc)).received == len(bad) + 1 and x)
+    st = wait_for(lambda: (x := one_status(s, svc)).keys[0].handled == 1 and x)
     k = {c.key: c for c in st.keys}[inp]
     assert (k.received, k.decode_errors, k.handled, k.handler_errors) == (len(bad) + 1,
                                                                          len(bad), 1, 0)
@@ -223,8 +223,7 @@ def test_malformed_payloads_counted_and_dropped(
     logged = [r for r in caplog.records if inp in r.getMessage()]
     assert len(logged) == 1, [r.getMessage() for r in logged]  # once per key, with a reason
     msg = logged[0].getMessage()
-    assert "over the limit" in msg or "malformed" in msg or "trailing" in msg or \
-        "schema" in msg, msg
+    assert msg.startswith("dropped") and len(msg.split(f"{inp}: ", 1)[1]) > 10, msg
 
 
 class _FlakyEcho(EchoService):
@@ -244,7 +243,7 @@ def test_handler_error_counted_and_service_keeps_going(
         put(s, svc.resolve_key("echo/in"), encode(EchoText(text="boom")))
         put(s, svc.resolve_key("echo/in"), encode(EchoText(text="ok", seq=2)))
         assert out.take(1)[0].seq == 2
-        st = one_status(s, svc)
+        st = wait_for(lambda: (x := one_status(s, svc)).keys[0].handled == 1 and x)
         assert st.handler_errors == 1 and st.published == 1
         assert "RuntimeError: boom" in (st.keys[0].last_error or "")
     out.close()
@@ -414,6 +413,8 @@ def test_settings_sources_and_precedence(tmp_path: Path, monkeypatch: pytest.Mon
     assert st.connect == ["tcp/127.0.0.1:1", "tcp/127.0.0.1:2"]
     assert st.zenoh_config == (tmp_path / "z.json5").resolve()  # relative to the file
     assert st.output == "out/x" and st.params == {"prefix": "f:"}
+    assert EchoSettings.load(f, params={"enabled": False}).params == {"prefix": "f:",
+                                                                     "enabled": False}
     svc = EchoService(st)
     assert svc.scope == "envrobot" and svc.params.prefix == "f:"
     assert svc.resolve_key("out/x") == "octodiff/filefleet/envrobot/out/x"
