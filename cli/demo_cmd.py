@@ -175,9 +175,11 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
         enc = zenoh.Encoding(ZENOH_ENCODING)
         session.put(rk.tf, encode(TFMessage(transforms=tuple(traj.static_transforms()),
                                             static=True)), encoding=enc)
+        static = {(t.parent, t.child) for t in traj.static_transforms()}
         n = 0
         for f in seq:
-            session.put(rk.tf, encode(TFMessage(transforms=tuple(f.transforms))), encoding=enc)
+            moving = tuple(t for t in f.transforms if (t.parent, t.child) not in static)
+            session.put(rk.tf, encode(TFMessage(transforms=moving)), encoding=enc)
             session.put(rk.depth, encode(DepthImage(stamp=f.stamp, frame_id="camera",
                                                     depth=f.depth, intrinsics=f.intrinsics)),
                         encoding=enc)

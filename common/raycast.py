@@ -161,6 +161,20 @@ def _clip_to_range(ox, oy, oz, px, py, pz, max_range):  # type: ignore[no-untype
 
 
 @nb.njit(cache=True, parallel=True)
+def _mark_hits(points, hit, res_factor, scratch, k0, dims):  # type: ignore[no-untyped-def]
+    """The end cells of the rays that hit (``hit[i]``) become occupied (2). Runs after the
+    free pass, so occupied wins; every write is 2, so the races are benign."""
+    for i in nb.prange(points.shape[0]):
+        if hit[i]:
+            j = _index(
+                k0, dims, _key(points[i, 0], res_factor), _key(points[i, 1], res_factor),
+                _key(points[i, 2], res_factor),
+            )  # fmt: skip
+            if j >= 0:
+                scratch[j] = 2
+
+
+@nb.njit(cache=True, parallel=True)
 def mark_scan(points, origin, max_range, resolution, scratch, k0, dims):  # type: ignore[no-untyped-def]
     """Mark one scan into ``scratch`` (a box of cells starting at key ``k0``, x fastest):
     free cells of all rays in parallel, then the occupied end cells, which win."""
@@ -174,14 +188,7 @@ def mark_scan(points, origin, max_range, resolution, scratch, k0, dims):  # type
         )
         hit[i] = is_hit
         _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims)
-    for i in nb.prange(n):  # all writes are 2, after the free pass: races are benign
-        if hit[i]:
-            j = _index(
-                k0, dims, _key(points[i, 0], res_factor), _key(points[i, 1], res_factor),
-                _key(points[i, 2], res_factor),
-            )  # fmt: skip
-            if j >= 0:
-                scratch[j] = 2
+    _mark_hits(points, hit, res_factor, scratch, k0, dims)
 
 
 @nb.njit(cache=True, parallel=True)
@@ -390,11 +397,4 @@ def mark_depth_fast(points, height, width, origin, max_range, resolution, focal,
         px, py, pz = points[i, 0], points[i, 1], points[i, 2]
         ex, ey, ez, _ = _clip_to_range(ox, oy, oz, px, py, pz, max_range)
         _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch, k0, dims)
-    for i in nb.prange(n):  # all writes are 2, after the free pass: races are benign
-        if hit[i]:
-            j = _index(
-                k0, dims, _key(points[i, 0], res_factor), _key(points[i, 1], res_factor),
-                _key(points[i, 2], res_factor),
-            )  # fmt: skip
-            if j >= 0:
-                scratch[j] = 2
+    _mark_hits(points, hit, res_factor, scratch, k0, dims)

@@ -45,14 +45,14 @@ Example (``services/echo.py`` is the complete one)::
 
         def setup(self) -> None:
             self.map = OccupancyMap(self.settings.resolution)
-            self.subscribe(self.keys.cloud, PointCloud, self.on_cloud)
+            self.subscribe(self.robot_keys.cloud, PointCloud, self.on_cloud)
             self.every(0.5, self.flush)
 
         def on_cloud(self, cloud: PointCloud, key: str) -> None:
             self.map.insert_point_cloud(..., max_range=self.params.max_range)
 
         def flush(self) -> None:
-            self.publish(self.keys.map_delta, MapDelta(...))
+            self.publish(self.robot_keys.map_delta, MapDelta(...))
 
 and one line in :data:`SERVICES` (``"mapper": "octodiff.services.mapper:MapperService"``) makes
 ``octodiff run mapper`` find it.
@@ -532,6 +532,18 @@ class Service(Generic[S, P]):
                 raise ValueError(f"service {cls.name!r} runs per robot: set `robot`")
             return robot
         return K.WORLDMODEL if robot is None else robot
+
+    @property
+    def robot_keys(self) -> K.RobotKeys:
+        """The keys of this service's robot (``RuntimeError`` in the worldmodel scope)."""
+        if isinstance(self.keys, K.RobotKeys):
+            return self.keys
+        raise RuntimeError(f"{self.instance_name} runs in the worldmodel scope, not a robot's")
+
+    @property
+    def worldmodel_keys(self) -> K.WorldModelKeys:
+        """The fleet's World Model keys (from any scope: robots talk to the planner too)."""
+        return K.WorldModelKeys(self.settings.fleet)
 
     @property
     def session(self) -> zenoh.Session:

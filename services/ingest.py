@@ -10,8 +10,13 @@ interpolated; static edges from ``static`` batches) and, for each frame whose se
 * a point cloud -> a world-frame :class:`PointCloud` on ``scan/cloud`` (NaN/Inf rows removed,
   optionally every ``stride``-th point, ``sensor_origin`` = the sensor position).
 
-A frame whose pose is unknown (no transform yet, or its stamp outside the buffered range by
-more than ``tf_tolerance``) is counted (metric ``skipped_no_pose``) and skipped.
+A frame whose pose cannot be looked up yet (its transforms have not arrived: the framework
+serves the ``tf`` and camera queues round-robin, so a frame may come before its transform) waits
+in a small pending queue (``pending_frames``) and is retried on every ``tf`` message, like a
+tf2 message filter. One still without a pose after ``pending_timeout`` seconds (or pushed out
+of the queue, or older than the buffered transforms) is counted (metric
+``skipped_no_pose``) and skipped. A dynamic sample for an edge that is already static is
+ignored (counted as ``tf_rejected``).
 
 Why :class:`PosedDepth` rather than a world cloud for depth cameras: at 30 fps a VGA frame is
 0.6 MB as a depth image but 3.7 MB as a float32 cloud, the back-projection is cheaper done
@@ -22,12 +27,15 @@ points loses. Consumers that want points call :meth:`PosedDepth.world_points`.
 
 from __future__ import annotations
 
+import time
+from collections import deque
+
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
 from octodiff.common.camera import Intrinsics, transform_points
-from octodiff.common.keys import RobotKeys
 from octodiff.common.frames import FrameTree, FrameTreeError
+from octodiff.common.keys import RobotKeys
 from octodiff.common.map_messages import PosedDepth
 from octodiff.common.messages import DepthImage, PointCloud, TFMessage
 from octodiff.services.base import Service, ServiceSettings
@@ -49,6 +57,8 @@ class IngestSettings(ServiceSettings):
     #: seconds of transforms kept, and how far outside the buffered range a lookup may be
     tf_cache: float = Field(30.0, gt=0)
     tf_tolerance: float = Field(0.05, ge=0)
+    pending_frames: int = Field(64, ge=0, le=10_000)
+    pending_timeout: float = Field(1.0, gt=0)
     queue_size: int = Field(256, ge=1, le=1_000_000)
 
 
@@ -75,6 +85,8 @@ class IngestService(Service[IngestSettings, IngestParams]):
         self.tree = FrameTree(cache_time=s.tf_cache, tolerance=s.tf_tolerance)
         self.skipped = 0
         self.published = 0
+        self.tf_rejected = 0
+        self.pending: deque[tuple[float, DepthImage | PointCloud]] = deque()
         rk = self.keys
         assert isinstance(rk, RobotKeys)
         self.out_depth = rk.scan_depth
@@ -84,26 +96,88 @@ class IngestService(Service[IngestSettings, IngestParams]):
         self.subscribe(rk.tf, TFMessage, self.on_tf)
         self.subscribe(rk.depth, DepthImage, self.on_depth)
         self.subscribe(rk.cloud, PointCloud, self.on_cloud)
+        self.every(min(0.25, self.settings.pending_timeout / 2), self.expire)
 
     def on_tf(self, msg: TFMessage, key: str) -> None:
-        self.tree.set_transforms(msg.transforms, static=msg.static)
+        for t in msg.transforms:
+            try:
+                self.tree.set_transform(t, static=msg.static)
+            except FrameTreeError as e:
+                self.tf_rejected += 1
+                self.set_metric("tf_rejected", self.tf_rejected)
+                if self.tf_rejected == 1:
+                    self.log.warning("transform ignored: %s (counted)", e)
+        self.retry()
 
-    def _pose(self, frame: str, stamp: float) -> np.ndarray | None:
+    def _skip(self, msg: DepthImage | PointCloud, why: str) -> None:
+        self.skipped += 1
+        self.set_metric("skipped_no_pose", self.skipped)
+        if self.skipped == 1:
+            self.log.warning("no pose for %s at %.3f: %s (counted, skipped)", msg.frame_id,
+                             msg.stamp, why)
+
+    def _lookup(self, msg: DepthImage | PointCloud) -> tuple[np.ndarray | None, str]:
         try:
-            m = self.tree.lookup(self.settings.world_frame, frame, stamp)
+            m = self.tree.lookup(self.settings.world_frame, msg.frame_id, msg.stamp)
         except FrameTreeError as e:
-            self.skipped += 1
-            self.set_metric("skipped_no_pose", self.skipped)
-            if self.skipped == 1:
-                self.log.warning("no pose for %s at %.3f: %s (counted, skipped)", frame,
-                                 stamp, e)
+            return None, str(e)
+        return np.asarray(m, dtype=np.float64), ""
+
+    def _pose(self, msg: DepthImage | PointCloud) -> np.ndarray | None:
+        """The pose now, or None (the frame is parked in the pending queue or skipped)."""
+        pose, why = self._lookup(msg)
+        if pose is not None:
+            return pose
+        if self._too_old(msg):
+            self._skip(msg, why)
             return None
-        return np.asarray(m, dtype=np.float64)
+        if self.settings.pending_frames == 0:
+            self._skip(msg, why)
+            return None
+        if len(self.pending) >= self.settings.pending_frames:
+            self._skip(self.pending.popleft()[1], "pending queue full")
+        self.pending.append((time.monotonic(), msg))
+        self.set_metric("pending", len(self.pending))
+        return None
+
+    def _too_old(self, msg: DepthImage | PointCloud) -> bool:
+        """Older than every buffered transform of the chain: waiting will not help."""
+        try:
+            latest = self.tree.latest_common_time(self.settings.world_frame, msg.frame_id)
+        except FrameTreeError:
+            return False
+        return bool(msg.stamp < latest - self.settings.tf_cache)
+
+    def retry(self) -> None:
+        """Handle the pending frames whose pose is known now (in arrival order)."""
+        if not self.pending:
+            return
+        keep: deque[tuple[float, DepthImage | PointCloud]] = deque()
+        for t, msg in self.pending:
+            pose, _ = self._lookup(msg)
+            if pose is None:
+                keep.append((t, msg))
+            elif isinstance(msg, DepthImage):
+                self._publish_depth(msg, pose)
+            else:
+                self._publish_cloud(msg, pose)
+        self.pending = keep
+        self.set_metric("pending", len(self.pending))
+
+    def expire(self) -> None:
+        """Skip pending frames older than ``pending_timeout``."""
+        now = time.monotonic()
+        while self.pending and now - self.pending[0][0] > self.settings.pending_timeout:
+            _, msg = self.pending.popleft()
+            self._skip(msg, f"no transform within {self.settings.pending_timeout} s")
+        self.set_metric("pending", len(self.pending))
 
     def on_depth(self, msg: DepthImage, key: str) -> None:
-        pose = self._pose(msg.frame_id, msg.stamp)
-        if pose is None:
-            return
+        pose = self._pose(msg)
+        if pose is not None:
+            self._publish_depth(msg, pose)
+
+    def _publish_depth(self, msg: DepthImage, pose: np.ndarray) -> None:
         p = self.params
         depth, k = subsample_depth(msg.depth, msg.intrinsics, p.stride)
         if p.max_depth > 0:
@@ -117,9 +191,11 @@ class IngestService(Service[IngestSettings, IngestParams]):
         self.set_metric("published_scans", self.published)
 
     def on_cloud(self, msg: PointCloud, key: str) -> None:
-        pose = self._pose(msg.frame_id, msg.stamp)
-        if pose is None:
-            return
+        pose = self._pose(msg)
+        if pose is not None:
+            self._publish_cloud(msg, pose)
+
+    def _publish_cloud(self, msg: PointCloud, pose: np.ndarray) -> None:
         pts = msg.points
         ok = np.isfinite(pts).all(axis=1)
         p = self.params

@@ -441,8 +441,11 @@ def test_robot_scoped_service_needs_a_robot() -> None:
 
     with pytest.raises(ValueError, match="runs per robot"):
         RobotOnly(ServiceSettings.load(None))
-    assert RobotOnly(ServiceSettings.load(None, robot="r1")).keys.alive("x") == \
-        "octodiff/default/r1/alive/x"
+    r = RobotOnly(ServiceSettings.load(None, robot="r1", fleet="f"))
+    assert r.keys.alive("x") == "octodiff/f/r1/alive/x" and r.robot_keys.tf == "octodiff/f/r1/tf"
+    assert r.worldmodel_keys.updates == "octodiff/f/worldmodel/updates"
+    with pytest.raises(RuntimeError, match="worldmodel scope"):
+        _ = EchoService(EchoSettings.load(None, robot="worldmodel")).robot_keys
 
 
 def test_zenoh_config_overrides(tmp_path: Path) -> None:
