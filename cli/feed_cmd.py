@@ -50,6 +50,8 @@ def replay(
     loop: Annotated[bool, typer.Option(help="start again at the end")] = False,
     selector: Annotated[str | None, typer.Option(help="only keys matching this selector")]
     = None,
+    wait_subscribers: Annotated[float, typer.Option(help="wait up to this many seconds for a "
+                                                         "subscriber before starting")] = 2.0,
     zenoh_config: ZenohFile = None, connect: Connect = None, listen: Listen = None,
     mode: Mode = None,
 ) -> None:
@@ -64,7 +66,8 @@ def replay(
     with _session(zenoh_config, connect, listen, mode) as s:
         try:
             stats = replay_to_zenoh(s, path, rate=rate, loop=loop, selector=selector,
-                                    should_stop=stop.is_set)
+                                    should_stop=stop.is_set,
+                                    wait_for_subscribers=wait_subscribers)
         except ValueError as e:
             err.print(f"[bold red]error:[/] {e}")
             raise typer.Exit(2) from None

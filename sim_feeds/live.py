@@ -14,6 +14,7 @@ from pathlib import Path
 import zenoh
 
 from octodiff.common.codec import ZENOH_ENCODING, DecodeError, decode
+from octodiff.services.session import CallbackThreads
 from octodiff.sim_feeds.recording import RecordingReader, RecordingWriter, ReplayStats, replay
 
 
@@ -79,6 +80,7 @@ class LiveRecorder:
     _q: queue.Queue[tuple[str, bytes, int] | None] = field(init=False, repr=False)
     _thread: threading.Thread | None = field(default=None, init=False, repr=False)
     _subs: list[zenoh.Subscriber] = field(default_factory=list, init=False, repr=False)
+    _cb: CallbackThreads = field(default_factory=CallbackThreads, init=False, repr=False)
 
     def __post_init__(self) -> None:
         self._q = queue.Queue(self.queue_size)
@@ -110,12 +112,14 @@ class LiveRecorder:
         self._writer = writer
         self._thread = threading.Thread(target=self._write_loop, args=(writer,), daemon=True)
         self._thread.start()
-        self._subs = [self.session.declare_subscriber(s, self._on_sample) for s in self.selectors]
+        self._subs = [self._cb.declare(self.session.declare_subscriber, s, self._on_sample)
+                      for s in self.selectors]
         return self
 
     def __exit__(self, *exc: object) -> None:
         for s in self._subs:
             s.undeclare()
+        self._cb.join()  # Zenoh's callback threads end after undeclare: wait for them
         self._q.put(None)
         if self._thread is not None:
             self._thread.join()

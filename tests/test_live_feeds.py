@@ -49,11 +49,10 @@ def test_replay_then_record_round_trip(tmp_path: Path) -> None:
     out = tmp_path / "out.mcap"
     with zenoh.open(_peer(listen=endpoint)) as rec_s, zenoh.open(_peer(connect=endpoint)) as pub_s:
         with LiveRecorder(rec_s, out, [keys.all]) as rec:
-            time.sleep(0.5)  # let the peers find each other and the subscription propagate
-            stats = replay_to_zenoh(pub_s, src, rate=0.0)
+            stats = replay_to_zenoh(pub_s, src, rate=0.0, wait_for_subscribers=20.0)
             for _ in range(3):
                 pub_s.put(keys.status, b"not a wire message")  # counted, not recorded
-            deadline = time.monotonic() + 5
+            deadline = time.monotonic() + 20  # a loaded CI machine can be slow
             while rec.written + rec.undecodable < 15 and time.monotonic() < deadline:
                 time.sleep(0.02)
     assert stats.published == 12
@@ -87,8 +86,9 @@ def test_replay_cli_publishes_to_a_listening_session(tmp_path: Path) -> None:
             int(decode(smp.payload.to_bytes(), DepthImage).depth[0, 0])))
         exe = Path(sys.executable).with_name("octodiff")
         r = subprocess.run([str(exe), "replay", str(src), "--rate", "0", "--mode", "peer",
-                            "--connect", endpoint], capture_output=True, text=True, timeout=60)
-        deadline = time.monotonic() + 5
+                            "--connect", endpoint, "--wait-subscribers", "20"],
+                           capture_output=True, text=True, timeout=60)
+        deadline = time.monotonic() + 20
         while len(got) < 5 and time.monotonic() < deadline:
             time.sleep(0.02)
         sub.undeclare()
