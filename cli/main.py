@@ -4,7 +4,15 @@ from __future__ import annotations
 
 import typer
 
-from octodiff.cli import compare_cmd, demo_cmd, feed_cmd, map_cmd, service_cmd
+from octodiff.cli import (
+    compare_cmd,
+    demo_cmd,
+    eval_cmd,
+    feed_cmd,
+    map_cmd,
+    service_cmd,
+    sim_cmd,
+)
 
 app = typer.Typer(
     name="octodiff",
@@ -13,14 +21,18 @@ app = typer.Typer(
     add_completion=False,
     pretty_exceptions_enable=False,
 )
+app.command("demo", short_help="The embedded demo: a simulated robot, every service, one "
+            "laptop, no router.")(demo_cmd.demo)
 app.add_typer(map_cmd.app, name="map")
-app.add_typer(__import__("octodiff.cli.sim_cmd", fromlist=["app"]).app, name="sim")
-app.command("eval")(__import__("octodiff.cli.eval_cmd", fromlist=["x"]).eval_command)
-app.command("compare")(compare_cmd.compare)
+app.command("compare", short_help="Changes between a model (map or regions) and a target "
+            "map.")(compare_cmd.compare)
+app.command("eval", short_help="The seed's evaluation protocol: TPR/FPR table and ROC "
+            "curves.")(eval_cmd.eval_command)
+app.add_typer(sim_cmd.app, name="sim")
+app.command("record", short_help="Record live Zenoh keys into an MCAP file.")(feed_cmd.record)
+app.command("replay", short_help="Replay an MCAP recording onto its Zenoh keys.")(
+    feed_cmd.replay)
 service_cmd.register(app)  # run, up, router, status, param
-app.command("record")(feed_cmd.record)
-app.command("replay")(feed_cmd.replay)
-app.command("demo")(demo_cmd.demo)
 
 
 @app.command()

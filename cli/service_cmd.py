@@ -405,10 +405,11 @@ def param_get(
 
 def register(app: typer.Typer) -> None:
     """Add these commands to the `octodiff` app."""
-    app.command("run")(run)
-    app.command("up")(up)
-    app.command("router")(router)
-    app.command("status")(status)
+    app.command("run", short_help="Run one service until SIGINT/SIGTERM.")(run)
+    app.command("up", short_help="Start the router and services of a profile; supervise "
+                "them.")(up)
+    app.command("router", short_help="A Zenoh router (a router-mode session).")(router)
+    app.command("status", short_help="Live services of a fleet and their counters.")(status)
     app.add_typer(param_app, name="param")
 
 
