@@ -41,7 +41,8 @@ def _free_port() -> int:
 
 
 def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int = 0,
-             timeout: float = 45.0, console: Any = None) -> dict[str, Any]:
+             timeout: float = 45.0, console: Any = None, rrd: Path | None = None
+             ) -> dict[str, Any]:
     """Run the demo; returns the result dict (what ``octodiff demo`` prints)."""
     import zenoh
 
@@ -52,12 +53,12 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
     from octodiff.common.messages import DepthImage, TFMessage
     from octodiff.common.occupancy_map import OccupancyMap
     from octodiff.common.worldmodel_messages import WorldObject
-    from octodiff.services.base import ServiceThread
+    from octodiff.services.base import Service, ServiceThread
     from octodiff.services.clusterer import ClustererService
     from octodiff.services.comparator import ComparatorService, ComparatorSettings
     from octodiff.services.ingest import IngestService, IngestSettings
     from octodiff.services.mapper import MapperService, MapperSettings
-    from octodiff.services.session import zenoh_config
+    from octodiff.services.session import close, undeclare, zenoh_config
     from octodiff.services.viz import VizService, VizSettings
     from octodiff.services.worldmodel import (
         WorldModelReplica,
@@ -116,7 +117,7 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
                                    ).model_dump(mode="json"))
     objects_path = out / "objects.json"
     objects_path.write_text(json.dumps({"objects": objects}, indent=1), encoding="utf-8")
-    rrd = out / "demo.rrd"
+    rrd = rrd if rrd is not None else out / "demo.rrd"
     if rrd.exists():
         rrd.unlink()
 
@@ -126,7 +127,7 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
     common: dict[str, Any] = dict(fleet=fleet, robot=robot, zenoh_mode="peer",
                                   multicast_scouting=False)
     cparams = {"search_region": list(region)}
-    services = [
+    services: list[Service[Any, Any]] = [
         WorldModelService(WorldModelSettings(**{**common, "robot": None},
                                              objects_file=str(objects_path)), session=session),
         VizService(VizSettings(**common, save=str(rrd)), session=session),
@@ -198,12 +199,12 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
             time.sleep(0.05)
     finally:
         if sub is not None:
-            sub.undeclare()
+            undeclare(sub)
         if replica is not None:
             replica.close()
         for t in reversed(threads):
             t.stop()
-        session.close()
+        close(session)
     wm = replica.model
     say(f"[bold]World Model[/] revision {wm.revision}: " + ", ".join(
         f"{o.id} {o.state}" for o in wm.objects.values() if o.state == "removed"
@@ -227,6 +228,8 @@ def demo(
     resolution: Annotated[float, typer.Option(help="map cell size, m", min=0.01,
                                               max=0.2)] = 0.04,
     seed: Annotated[int, typer.Option(help="scene / noise seed")] = 0,
+    rrd: Annotated[Path | None, typer.Option("--rrd", "--save", help="the Rerun recording "
+                                             "(default: OUT/demo.rrd)")] = None,
     quiet: Annotated[bool, typer.Option("--quiet", "-q", help="no progress on stderr")] = False,
     verbose: Annotated[bool, typer.Option("--verbose", "-v", help="service logs")] = False,
 ) -> None:
@@ -239,7 +242,7 @@ def demo(
     console = None if quiet else Console(stderr=True)
     try:
         result = run_demo(out, frames=frames, resolution=resolution, seed=seed,
-                          console=console)
+                          console=console, rrd=rrd)
     except TimeoutError as e:
         typer.echo(f"error: {e}", err=True)
         raise typer.Exit(1) from None

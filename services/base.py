@@ -1108,6 +1108,12 @@ class ServiceThread:
 #: ``octodiff.services`` group.
 SERVICES: dict[str, str | type[Service[Any, Any]]] = {
     "echo": "octodiff.services.echo:EchoService",
+    "ingest": "octodiff.services.ingest:IngestService",
+    "mapper": "octodiff.services.mapper:MapperService",
+    "comparator": "octodiff.services.comparator:ComparatorService",
+    "clusterer": "octodiff.services.clusterer:ClustererService",
+    "worldmodel": "octodiff.services.worldmodel:WorldModelService",
+    "viz": "octodiff.services.viz:VizService",
 }
 #: Names that are not services (``octodiff.services.runner router`` runs the Zenoh router).
 RESERVED_NAMES = frozenset({"router"})

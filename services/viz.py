@@ -12,8 +12,8 @@ Entity paths (all under ``world``, z up; timeline ``sensor_time``, the stamps of
 * ``world/worldmodel/objects`` -- ``Boxes3D`` of the World Model objects (present: green,
   removed: grey), from ``worldmodel/state`` at start and ``worldmodel/delta`` after.
 
-Output: ``save`` (an ``.rrd`` file), ``connect`` (a viewer's gRPC url, ``rerun`` running
-elsewhere) or ``serve`` (this process serves the data on a gRPC port).
+Output: ``save`` (an ``.rrd`` file), ``rerun_connect`` (a viewer's gRPC url, ``rerun``
+running elsewhere) or ``rerun_serve`` (this process serves the data on a gRPC port).
 """
 
 from __future__ import annotations
@@ -50,8 +50,10 @@ class VizParams(BaseModel):
 
 class VizSettings(ServiceSettings):
     save: str | None = None  # .rrd file
-    connect: str | None = None  # rerun+http://host:9876/proxy
-    serve: bool = False
+    #: a Rerun viewer's gRPC url (``rerun+http://127.0.0.1:9876/proxy``); ``connect`` is
+    #: taken: it is the Zenoh endpoints of every service
+    rerun_connect: str | None = None
+    rerun_serve: bool = False  # serve the data on a gRPC port from this process
     application_id: str = "octodiff"
     queue_size: int = Field(256, ge=1, le=1_000_000)
 
@@ -77,9 +79,9 @@ class VizService(Service[VizSettings, VizParams]):
         if s.save:
             Path(s.save).parent.mkdir(parents=True, exist_ok=True)
             self.rec.save(s.save)
-        elif s.connect:
-            self.rec.connect_grpc(s.connect)
-        elif s.serve:
+        elif s.rerun_connect:
+            self.rec.connect_grpc(s.rerun_connect)
+        elif s.rerun_serve:
             self.url = self.rec.serve_grpc()
             self.log.info("rerun data served at %s", self.url)
         self.rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True)
@@ -174,5 +176,5 @@ class VizService(Service[VizSettings, VizParams]):
     def teardown(self) -> None:
         self.log_map()
         self.rec.flush()
-        if self.settings.save or self.settings.connect:
+        if self.settings.save or self.settings.rerun_connect:
             self.rec.disconnect()
