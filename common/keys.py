@@ -31,6 +31,7 @@ import zenoh
 
 __all__ = [
     "PREFIX",
+    "SENSOR_STREAMS",
     "TOPICS",
     "WORLDMODEL",
     "KeyNameError",
@@ -39,6 +40,7 @@ __all__ = [
     "TopicSpec",
     "WorldModelKeys",
     "alive_selector",
+    "drops_under_congestion",
     "fleet_selector",
     "includes",
     "intersects",
@@ -89,6 +91,12 @@ class TopicSpec:
         """The documented form, e.g. ``octodiff/<fleet>/<robot>/camera/depth``."""
         scope = {"robot": "<robot>", "worldmodel": WORLDMODEL, "any": "<scope>"}[self.scope]
         return f"{PREFIX}/<fleet>/{scope}/" + self.path.replace("{service}", "<service>")
+
+
+#: Streams where a fresh sample beats a late one: their publishers drop under congestion
+#: (Zenoh's default). Every other topic carries state (map deltas, changes, World Model) and
+#: blocks instead, so nothing is lost silently.
+SENSOR_STREAMS = frozenset({"camera/depth", "camera/color", "cloud", "scan/depth", "scan/cloud"})
 
 
 #: Message types that later work will add (named here so the table says what goes where).
@@ -410,6 +418,15 @@ class ParsedKey(NamedTuple):
 
     def key(self) -> str:
         return key(self.fleet, self.scope, self.topic, self.service)
+
+
+def drops_under_congestion(k: str) -> bool:
+    """True for keys of `SENSOR_STREAMS` (publish with congestion control DROP), False for
+    state topics (BLOCK) and for keys outside the scheme."""
+    try:
+        return parse_key(k).topic in SENSOR_STREAMS
+    except KeyNameError:
+        return False
 
 
 def parse_key(k: str) -> ParsedKey:

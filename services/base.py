@@ -1028,8 +1028,10 @@ class Service(Generic[S, P]):
             with self._lock:
                 pub = self._publishers.get(k)
                 if pub is None:
+                    cc = (zenoh.CongestionControl.DROP if K.drops_under_congestion(k)
+                          else zenoh.CongestionControl.BLOCK)
                     pub = self.session.declare_publisher(
-                        k, encoding=zenoh.Encoding(ZENOH_ENCODING))
+                        k, encoding=zenoh.Encoding(ZENOH_ENCODING), congestion_control=cc)
                     self._publishers[k] = pub
                     self._out.setdefault(k, _Stats(k, "out"))
         return pub

@@ -205,3 +205,13 @@ def test_docs_in_sync() -> None:
         "docs/keys.md is stale: run `python -m octodiff.common.keys docs/keys.md`")
     for t in K.TOPICS:
         assert f"`{t.pattern()}`" in text
+
+
+def test_sensor_streams_drop_state_topics_block() -> None:
+    from octodiff.common.keys import SENSOR_STREAMS, drops_under_congestion
+
+    rk = K.RobotKeys("f", "r1")
+    assert drops_under_congestion(rk.depth) and drops_under_congestion(rk.cloud)
+    for k in (rk.changes, rk.map_delta, rk.cells, K.WorldModelKeys("f").delta, "not/ours"):
+        assert not drops_under_congestion(k)
+    assert SENSOR_STREAMS <= {t.name for t in K.TOPICS}

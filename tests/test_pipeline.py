@@ -102,13 +102,16 @@ def frames(n: int, scene: Any = None, noise: NoiseConfig | None = None) -> tuple
 
 def publish_frames(s: zenoh.Session, rk: RobotKeys, traj: Any, fs: list[Any]) -> None:
     static = traj.static_transforms()
-    s.put(rk.tf, encode(TFMessage(transforms=tuple(static), static=True)), encoding=ENC)
+    block = zenoh.CongestionControl.BLOCK  # a test must not lose frames to a busy machine
+    s.put(rk.tf, encode(TFMessage(transforms=tuple(static), static=True)), encoding=ENC,
+          congestion_control=block)
     names = {(t.parent, t.child) for t in static}
     for f in fs:
         moving = tuple(t for t in f.transforms if (t.parent, t.child) not in names)
-        s.put(rk.tf, encode(TFMessage(transforms=moving)), encoding=ENC)
+        s.put(rk.tf, encode(TFMessage(transforms=moving)), encoding=ENC, congestion_control=block)
         s.put(rk.depth, encode(DepthImage(stamp=f.stamp, frame_id="camera", depth=f.depth,
-                                          intrinsics=f.intrinsics)), encoding=ENC)
+                                          intrinsics=f.intrinsics)), encoding=ENC,
+              congestion_control=block)
 
 
 def test_ingest_poses_frames_and_skips_unknown(hub: tuple[zenoh.Session, str],
