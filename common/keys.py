@@ -93,10 +93,12 @@ class TopicSpec:
         return f"{PREFIX}/<fleet>/{scope}/" + self.path.replace("{service}", "<service>")
 
 
-#: Streams where a fresh sample beats a late one: their publishers drop under congestion
-#: (Zenoh's default). Every other topic carries state (map deltas, changes, World Model) and
-#: blocks instead, so nothing is lost silently.
-SENSOR_STREAMS = frozenset({"camera/depth", "camera/color", "cloud", "scan/depth", "scan/cloud"})
+#: Raw sensor streams, where a fresh sample beats a late one: their publishers drop under
+#: congestion (Zenoh's default). Every other topic blocks instead, so nothing is lost
+#: silently in transport: derived streams (``scan/*``) push back to the ingest service,
+#: whose bounded inbox drops the oldest frame *and counts it*; state topics (map deltas,
+#: changes, the World Model) must not lose anything.
+SENSOR_STREAMS = frozenset({"camera/depth", "camera/color", "cloud"})
 
 
 #: Message types that later work will add (named here so the table says what goes where).
