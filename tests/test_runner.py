@@ -256,7 +256,7 @@ def test_supervisor_backoff_and_policy(tmp_path: Path) -> None:
 def test_profiles_load() -> None:
     for name in ("laptop", "robot", "server"):
         prof = load_profile(name)
-        assert [s.name for s in prof.services] == ["echo"]
+        assert prof.services  # what each lists: tests/test_profiles.py
     server = load_profile("server")
     assert server.router is not None and server.router.listen == ["tcp/0.0.0.0:7447"]
     assert server.common["robot"] == "worldmodel"

@@ -5,6 +5,11 @@
 #
 # Keys other than services / router / restart / threads / description are service settings
 # (ServiceSettings fields) given to every service; a service's own `settings` win.
+#
+# The comparator needs the *model* map to compare against: `model_file` below is relative to
+# the directory `octodiff up` runs in, and `octodiff demo` (default --out octodiff-demo)
+# writes one there. Point it at your own recorded map (.bt / .ot) otherwise, or replace it by
+# `regions_file: ...` (mode 2).
 description: one machine, peers on loopback, no router
 fleet: lab
 robot: r1
@@ -12,10 +17,16 @@ zenoh_config: ../zenoh/laptop.json5
 threads: false
 restart: {policy: on-failure, initial_backoff: 0.5, max_backoff: 30, stable_after: 10}
 services:
-  # Until the pipeline services land only the demo runs. The full laptop list will be:
-  #   ingest, mapper, comparator, clusterer   (robot r1's pipeline)
-  #   worldmodel                              (planner; settings: {robot: worldmodel})
-  #   viz                                     (Rerun viewer bridge)
-  - name: echo
-    settings:
-      params: {prefix: ""}
+  # robot r1's pipeline
+  - ingest                                  # camera/depth + tf -> scan/depth
+  - name: mapper                            # scan/* -> map/delta, map/full
+    settings: {resolution: 0.05, delta_period: 0.5, params: {fast: true}}
+  - name: comparator                        # model vs map/delta -> cells
+    settings: {model_file: octodiff-demo/model.bt, period: 1.0}
+  - clusterer                               # cells -> changes
+  # the planner: fleet-wide World Model (worldmodel/delta, worldmodel/state)
+  - name: worldmodel
+    settings: {robot: worldmodel}
+  # the Rerun bridge of r1 and the World Model (open the file with `rerun octodiff-lab.rrd`)
+  - name: viz
+    settings: {save: octodiff-lab.rrd}

@@ -2,12 +2,24 @@
 # the router address there, or override it here with `connect: [tcp/ROUTER:7447]`).
 #   octodiff up robot
 # Per robot, set `robot:` (or OCTODIFF_ROBOT=..., which overrides the file).
+#
+# The operator MUST set the comparator's `model_file` (the reference map of this robot's
+# workspace, .bt / .ot) -- the path below is a placeholder: the comparator fails to start
+# (and is restarted with backoff) until the file exists. OCTODIFF_MODEL_FILE=/path/map.bt
+# overrides it without editing this file; `regions_file: ...` instead selects mode 2.
+#
+# Bandwidth: camera/depth and scan/depth are ~18 MB/s each at 30 fps VGA (docs/performance.md).
+# As separate client processes they travel via the router; `octodiff up robot --threads` runs
+# the four services on one session (in-process delivery between them).
 description: per-robot pipeline, client of the site router
 fleet: site1
 robot: r1
 zenoh_config: ../zenoh/robot.json5
 restart: {policy: on-failure, initial_backoff: 0.5, max_backoff: 30, stable_after: 10}
 services:
-  # Will list: ingest (camera/depth + tf -> scans), mapper (occupancy map, map/delta,
-  # map/full), comparator (cells), clusterer (changes). Only the demo exists now.
-  - echo
+  - ingest                                  # camera/depth + tf -> scan/depth
+  - name: mapper                            # scan/* -> map/delta, map/full
+    settings: {resolution: 0.05, delta_period: 0.5, params: {fast: true}}
+  - name: comparator                        # model vs map/delta -> cells
+    settings: {model_file: /var/lib/octodiff/model.bt, period: 1.0}
+  - clusterer                               # cells -> changes (to the worldmodel)

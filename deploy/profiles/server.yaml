@@ -11,6 +11,10 @@ router:
   listen: [tcp/0.0.0.0:7447]
 restart: {policy: on-failure, initial_backoff: 0.5, max_backoff: 30, stable_after: 10}
 services:
-  # Will list: worldmodel (scene graph, merges robot updates, publishes deltas), viz (Rerun
-  # bridge of the fleet). Only the demo exists now.
-  - echo
+  # scene graph: merges every robot's changes, publishes worldmodel/delta, answers
+  # worldmodel/state. `objects_file: objects.yaml` gives it the initial objects.
+  - worldmodel
+  # Rerun bridge: one robot's pipeline (set its `robot`) plus the World Model, served on
+  # Rerun's gRPC port (view with `rerun --connect rerun+http://SERVER:9876/proxy`).
+  - name: viz
+    settings: {robot: r1, rerun_serve: true}
