@@ -8,21 +8,19 @@ own client sessions) receive it. Every wait is bounded; every process is killed 
 
 from __future__ import annotations
 
-import faulthandler
 import signal
-import socket
 import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import pytest
 import zenoh
+from netutil import free_port
 
 from octodiff.common.change_messages import InconsistentCellsMessage
 from octodiff.common.codec import ZENOH_ENCODING, decode, encode
@@ -38,17 +36,8 @@ BOX_MIN = np.array([1.0, 0.2, 0.5])
 BOX_CELLS = (6, 6, 6)  # a 0.3 m cube
 
 
-@pytest.fixture(autouse=True)
-def _watchdog() -> Iterator[None]:
-    faulthandler.dump_traceback_later(60, exit=True)
-    yield
-    faulthandler.cancel_dump_traceback_later()
+WATCHDOG_SECONDS = 60  # see conftest._watchdog
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(pred: Callable[[], Any], timeout: float, what: str,

@@ -3,12 +3,12 @@ the bus is the recording, key for key and byte for byte, in order."""
 
 from __future__ import annotations
 
-import socket
 import time
 from pathlib import Path
 
 import numpy as np
 import zenoh
+from netutil import free_port
 
 from octodiff.common.camera import Intrinsics
 from octodiff.common.codec import decode, encode
@@ -17,12 +17,6 @@ from octodiff.common.messages import DepthImage
 from octodiff.services.session import zenoh_config
 from octodiff.sim_feeds.live import LiveRecorder, replay_to_zenoh
 from octodiff.sim_feeds.recording import RecordingReader, RecordingWriter
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def _peer(listen: str | None = None, connect: str | None = None) -> zenoh.Config:
@@ -45,7 +39,7 @@ def test_replay_then_record_round_trip(tmp_path: Path) -> None:
             data = encode(msg)
             w.write(keys.depth, data, int(round(msg.stamp * 1e9)))
             sent.append(data)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     out = tmp_path / "out.mcap"
     with zenoh.open(_peer(listen=endpoint)) as rec_s, zenoh.open(_peer(connect=endpoint)) as pub_s:
         with LiveRecorder(rec_s, out, [keys.all]) as rec:
@@ -79,7 +73,7 @@ def test_replay_cli_publishes_to_a_listening_session(tmp_path: Path) -> None:
             m = DepthImage(stamp=float(i), frame_id="camera",
                            depth=np.full((240, 320), i, dtype=np.uint16), intrinsics=intr)
             w.write(keys.depth, m, i * 10**9)
-    endpoint = f"tcp/127.0.0.1:{_free_port()}"
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
     got: list[int] = []
     with zenoh.open(_peer(listen=endpoint)) as s:
         sub = s.declare_subscriber(keys.depth, lambda smp: got.append(

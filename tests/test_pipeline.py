@@ -3,9 +3,7 @@ ingest, mapper (deltas + map/full), comparator + clusterer on a known pair."""
 
 from __future__ import annotations
 
-import faulthandler
 import queue
-import socket
 import time
 import uuid
 from collections.abc import Callable, Iterator
@@ -14,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
+from netutil import free_port
 
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_messages import ChangeReports
@@ -39,17 +38,8 @@ ENC = zenoh.Encoding(ZENOH_ENCODING)
 QVGA = Intrinsics.kinect_qvga()
 
 
-@pytest.fixture(autouse=True)
-def _watchdog() -> Iterator[None]:
-    faulthandler.dump_traceback_later(60, exit=True)
-    yield
-    faulthandler.cancel_dump_traceback_later()
+WATCHDOG_SECONDS = 60  # see conftest._watchdog
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 @pytest.fixture

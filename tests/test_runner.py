@@ -3,24 +3,23 @@ supervisor's restarts and its stop (`octodiff up`). Every wait is bounded."""
 
 from __future__ import annotations
 
-import faulthandler
 import json
 import os
 import queue
 import signal
-import socket
 import subprocess
 import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
 import zenoh
+from netutil import free_port
 from typer.testing import CliRunner
 
 from octodiff.cli.main import app
@@ -41,17 +40,8 @@ OCTODIFF = Path(sys.executable).parent / "octodiff"
 REPO = Path(__file__).resolve().parents[1]
 
 
-@pytest.fixture(autouse=True)
-def _watchdog() -> Iterator[None]:
-    faulthandler.dump_traceback_later(40, exit=True)
-    yield
-    faulthandler.cancel_dump_traceback_later()
+WATCHDOG_SECONDS = 40  # see conftest._watchdog
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def wait_for(pred: Callable[[], Any], timeout: float = 10.0, every: float = 0.05) -> Any:

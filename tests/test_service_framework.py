@@ -4,12 +4,10 @@ liveliness, clean stop; settings and Zenoh config building."""
 
 from __future__ import annotations
 
-import faulthandler
 import json
 import logging
 import os
 import queue
-import socket
 import threading
 import time
 import uuid
@@ -20,6 +18,7 @@ from typing import Any
 import msgpack
 import pytest
 import zenoh
+from netutil import free_port
 from typer.testing import CliRunner
 
 from octodiff.cli.main import app
@@ -41,18 +40,8 @@ from octodiff.services.session import ZenohConfigError, zenoh_config
 LIMIT = 4096  # max_message_bytes of the services under test
 
 
-@pytest.fixture(autouse=True)
-def _watchdog() -> Iterator[None]:
-    """No test may hang CI: dump every thread's stack and exit after 30 s."""
-    faulthandler.dump_traceback_later(30, exit=True)
-    yield
-    faulthandler.cancel_dump_traceback_later()
+WATCHDOG_SECONDS = 30  # see conftest._watchdog
 
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
 
 
 def peer_config(listen: str | None = None, connect: str | None = None) -> zenoh.Config:

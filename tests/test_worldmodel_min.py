@@ -3,14 +3,11 @@ replica that converges by query + deltas (real Zenoh peers on 127.0.0.1)."""
 
 from __future__ import annotations
 
-import faulthandler
-import socket
 import time
 import uuid
-from collections.abc import Iterator
 
-import pytest
 import zenoh
+from netutil import free_port
 
 from octodiff.common.change_messages import ChangeReports
 from octodiff.common.change_report import ChangeKind, ChangeReport
@@ -69,17 +66,11 @@ def test_reports_become_updates() -> None:
     assert decode(encode(d1), WorldModelDelta) == d1
 
 
-@pytest.fixture(autouse=True)
-def _watchdog() -> Iterator[None]:
-    faulthandler.dump_traceback_later(30, exit=True)
-    yield
-    faulthandler.cancel_dump_traceback_later()
+WATCHDOG_SECONDS = 30  # see conftest._watchdog
 
 
 def test_worldmodel_service_and_replica(tmp_path: object) -> None:
-    with socket.socket() as so:
-        so.bind(("127.0.0.1", 0))
-        ep = f"tcp/127.0.0.1:{so.getsockname()[1]}"
+    ep = f"tcp/127.0.0.1:{free_port()}"
     fleet = "t" + uuid.uuid4().hex[:10]
     objects = tmp_path / "objects.yaml"  # type: ignore[operator]
     objects.write_text("objects:\n  - {id: box-1, kind: box, center: [0, 1, 0.5], "
