@@ -87,6 +87,7 @@ __all__ = [
     "get_message_type",
     "message_types",
     "peek_schema",
+    "summarize_validation_error",
 ]
 
 #: Zenoh ``Encoding`` string of every octodiff payload (``zenoh.Encoding(ZENOH_ENCODING)``).
@@ -602,11 +603,13 @@ def _header(obj: Any, expected: type[Message] | None) -> type[Message]:
     return cls
 
 
-def _summarise(e: ValidationError, limit: int = 3) -> str:
+def summarize_validation_error(e: ValidationError, limit: int = 3, root: str = "(message)") -> str:
+    """The first ``limit`` errors of a validation as one line, ``field.path: message; ...``
+    (``root`` names an error on the whole object)."""
     parts = []
     errs = e.errors(include_url=False, include_input=False)
     for err in errs[:limit]:
-        loc = ".".join(str(x) for x in err.get("loc", ())) or "(message)"
+        loc = ".".join(str(x) for x in err.get("loc", ())) or root
         parts.append(f"{loc}: {err.get('msg', 'invalid')}")
     more = f" (+{len(errs) - limit} more)" if len(errs) > limit else ""
     return "; ".join(parts) + more
@@ -639,7 +642,7 @@ def decode(
     try:
         msg = cls.model_validate(fields, strict=True, context={_WIRE: True})
     except ValidationError as e:
-        raise DecodeError(_summarise(e), cls.SCHEMA) from None
+        raise DecodeError(summarize_validation_error(e), cls.SCHEMA) from None
     except Exception as e:  # a validator that raised something else on hostile input
         raise DecodeError(f"invalid: {type(e).__name__}: {e}", cls.SCHEMA) from None
     return msg

@@ -95,6 +95,7 @@ from octodiff.common.codec import (
     Message,
     decode,
     encode,
+    summarize_validation_error,
 )
 from octodiff.services.session import CallbackThreads, ZenohMode, close, open_session
 
@@ -444,14 +445,8 @@ P = TypeVar("P", bound=BaseModel)
 M = TypeVar("M", bound=Message)
 
 
-def _summary(e: ValidationError, limit: int = 3) -> str:
-    parts = []
-    errs = e.errors(include_url=False, include_input=False)
-    for err in errs[:limit]:
-        loc = ".".join(str(x) for x in err.get("loc", ())) or "(params)"
-        parts.append(f"{loc}: {err.get('msg', 'invalid')}")
-    more = f" (+{len(errs) - limit} more)" if len(errs) > limit else ""
-    return "; ".join(parts) + more
+def _summary(e: ValidationError) -> str:
+    return summarize_validation_error(e, root="(params)")
 
 
 class Service(Generic[S, P]):
