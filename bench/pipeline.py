@@ -3,6 +3,7 @@ ingest -> mapper (fast mode) -> comparator -> clusterer -> worldmodel, in one pr
 Zenoh peer session (like ``octodiff demo``).
 
     .venv/bin/python bench/pipeline.py [--seconds 3] [--fps 30] [--qvga] [--resolution 0.05]
+        [--delta-period 0.03] [--period 0.03] [--repeats 1]
 
 1. Two rack scenes (``rack_scenarios``: the base scene and one with a box taken away and one
    added). The *model* map: the base scene's sweep integrated directly (``model.bt``).
@@ -20,7 +21,10 @@ a frame's send time to the first ``map/delta`` / ``cells`` / ``changes`` message
 covers it (median, p99, max; every message gives one sample: its stamp is the newest frame in
 the map it was computed from), frames dropped or skipped per service (status counters),
 and bytes/s per key (every sample on ``octodiff/<fleet>/**``, counted by a subscriber of the
-same session, over the replay window). ``--json`` prints the numbers as one JSON line instead.
+same session, over the replay window), and the CPU the process used over that window (cores:
+CPU seconds of all its threads / wall seconds). ``--repeats N`` runs it N times (a shared
+machine is noisy) and adds a table of every run's headline figures and their medians.
+``--json`` prints the numbers as JSON lines instead (one per run).
 """
 
 from __future__ import annotations
@@ -48,7 +52,7 @@ def _pct(xs: list[float], q: float) -> float:
 
 
 def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
-        timeout: float, out: Path) -> dict[str, Any]:
+        delta_period: float, timeout: float, out: Path) -> dict[str, Any]:
     import zenoh
 
     from octodiff.common.camera import Intrinsics
@@ -57,7 +61,7 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
     from octodiff.common.keys import RobotKeys, WorldModelKeys
     from octodiff.common.map_messages import MapDelta
     from octodiff.common.occupancy_map import OccupancyMap
-    from octodiff.common.worldmodel_messages import WorldModelDelta, WorldObject
+    from octodiff.common.worldmodel_messages import WorldModelDelta
     from octodiff.services.base import Service, ServiceThread
     from octodiff.services.clusterer import ClustererService
     from octodiff.services.comparator import ComparatorService, ComparatorSettings
@@ -67,9 +71,10 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
     from octodiff.services.worldmodel import WorldModelService, WorldModelSettings
     from octodiff.sim_feeds.camera import NoiseConfig, PoseErrorConfig, render_sequence
     from octodiff.sim_feeds.recording import RecordingReader, RecordingWriter, record_frames, replay
-    from octodiff.sim_feeds.scenarios import object_box, rack_scenarios, rack_search_region
+    from octodiff.sim_feeds.scenarios import rack_scenarios, rack_search_region
     from octodiff.sim_feeds.scene import ObjectKind
     from octodiff.sim_feeds.trajectory import ArmSweep
+    from octodiff.sim_feeds.world_model import world_model_of
 
     rk, wk = RobotKeys(FLEET, ROBOT), WorldModelKeys(FLEET)
     wm_updates: list[str] = []
@@ -89,17 +94,10 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
     model_path = out / "model.bt"
     model.save(model_path)
     t_model = time.perf_counter() - t0
-    # the World Model starts with the base scene's boxes (as in the demo)
+    # the World Model starts with the base scene's graph (as in the demo), in memory
+    wm_path = out / "worldmodel.json"
+    world_model_of(base).save(wm_path)
     base_boxes = sorted(o.id for o in base.of_kind(ObjectKind.BOX))
-    objects = []
-    for oid in base_boxes:
-        b = object_box(base, oid)
-        objects.append(WorldObject(id=oid, kind="box",
-                                   center=tuple((b[i] + b[i + 3]) / 2 for i in range(3)),
-                                   size=tuple(b[i + 3] - b[i] for i in range(3))
-                                   ).model_dump(mode="json"))
-    objects_path = out / "objects.json"
-    objects_path.write_text(json.dumps({"objects": objects}), encoding="utf-8")
     truth = {"missing": sorted(set(base_boxes) - {o.id for o in target.of_kind(ObjectKind.BOX)}),
              "exceeding": sorted({o.id for o in target.of_kind(ObjectKind.BOX)}
                                  - set(base_boxes))}
@@ -121,7 +119,8 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
                                   multicast_scouting=False)
     cparams = {"search_region": list(rack_search_region(base))}
     ingest = IngestService(IngestSettings(**common), session=session)
-    mapper = MapperService(MapperSettings(**common, resolution=resolution, delta_period=0.1,
+    mapper = MapperService(MapperSettings(**common, resolution=resolution,
+                                          delta_period=delta_period,
                                           params={"fast": True}), session=session)
     comp = ComparatorService(ComparatorSettings(**common, model_file=str(model_path),
                                                 period=period, params=cparams),
@@ -129,7 +128,7 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
     clus = ClustererService(ClustererService.Settings(**common, params=cparams),
                             session=session)
     wm = WorldModelService(WorldModelSettings(**{**common, "robot": None},
-                                              objects_file=str(objects_path)), session=session)
+                                              worldmodel_file=str(wm_path)), session=session)
     services: list[Service[Any, Any]] = [wm, clus, comp, mapper, ingest]
 
     lock = threading.Lock()
@@ -170,7 +169,8 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
         except Exception:
             return
         with lock:
-            wm_updates.extend(f"rev {u.revision} {u.op} {u.object.id}" for u in d.updates)
+            wm_updates.extend(f"rev {u.revision} " + (u.event.describe() if u.event else "edit")
+                              for u in d.updates)
 
     subs = [session.declare_subscriber(f"octodiff/{FLEET}/**", on_any),
             session.declare_subscriber(wk.delta, on_wm),
@@ -193,11 +193,11 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
             if key == rk.depth:
                 sent[stamp_ns] = time.monotonic()
 
-        t_replay0 = time.monotonic()
+        t_replay0, cpu0 = time.monotonic(), time.process_time()
         stats = replay(reader, publish, rate=1.0)
         t_replay1 = time.monotonic()
         finished = done.wait(timeout)
-        t_end = time.monotonic()
+        t_end, cpu1 = time.monotonic(), time.process_time()
         time.sleep(0.3)  # the World Model's update of the last cycle
         status = {s.instance_name: s.status() for s in services}
         for p in pubs.values():
@@ -249,7 +249,8 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
     last = last_changes[0] if last_changes else None
     return {
         "frames": n_frames, "fps": fps, "camera": f"{k.width}x{k.height}",
-        "resolution": resolution, "comparator_period": period,
+        "resolution": resolution, "comparator_period": period, "delta_period": delta_period,
+        "cpu_cores": (cpu1 - cpu0) / (t_end - t_replay0),
         "render_s": round(t_render, 2), "model_s": round(t_model, 2),
         "replay_s": round(t_replay1 - t_replay0, 3), "replay_max_late_ms":
             round(1e3 * stats.max_late, 1),
@@ -272,13 +273,14 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
 def table(r: dict[str, Any]) -> str:
     out = [f"`bench/pipeline.py`: {r['frames']} frames {r['camera']} at {r['fps']:g} fps "
            f"(replayed in {r['replay_s']:.2f} s, worst lateness {r['replay_max_late_ms']} ms), "
-           f"map {r['resolution']} m fast mode, comparator period {r['comparator_period']} s; "
-           f"{r['cpus']} cores, load {r['load'][0]}", "",
+           f"map {r['resolution']} m fast mode, delta period {r['delta_period']} s, comparator "
+           f"period {r['comparator_period']} s; {r['cpus']} cores, load {r['load'][0]}", "",
            "| measure | value |", "|---|---|",
            f"| frames sent / s | {r['send_fps']:.1f} |",
            f"| frames integrated / s at the mapper | {r['mapper_fps']:.1f} |",
            f"| frames integrated (of {r['frames']}) | {r['mapper_scans']} |",
-           f"| every frame reached `changes` | {r['all_frames_in_changes']} |"]
+           f"| every frame reached `changes` | {r['all_frames_in_changes']} |",
+           f"| CPU of the process, cores | {r['cpu_cores']:.2f} |"]
     for name, lat in r["latency"].items():
         out.append(f"| frame -> `{name}`: median / p99 / max ms ({lat['messages']} msgs) | "
                    f"{lat['median_ms']:.0f} / {lat['p99_ms']:.0f} / {lat['max_ms']:.0f} |")
@@ -300,20 +302,57 @@ def table(r: dict[str, Any]) -> str:
     return "\n".join(out)
 
 
+def summary(runs: list[dict[str, Any]]) -> str:
+    """Every run's headline figures and their medians (the machine is shared and noisy)."""
+    cols = [("load", lambda r: r["load"][0]),
+            ("frames/s mapped", lambda r: r["mapper_fps"]),
+            ("dropped", lambda r: sum(s["dropped"] for s in r["services"].values())),
+            ("CPU cores", lambda r: r["cpu_cores"]),
+            ("changes/msg median ms", lambda r: r["latency"]["changes"]["median_ms"]),
+            ("changes/msg p99 ms", lambda r: r["latency"]["changes"]["p99_ms"]),
+            ("changes/frame median ms", lambda r: r["latency"]["changes"]["frame_median_ms"]),
+            ("changes/frame p99 ms", lambda r: r["latency"]["changes"]["frame_p99_ms"]),
+            ("`changes` msgs", lambda r: r["latency"]["changes"]["messages"])]
+    out = ["| run | " + " | ".join(c for c, _ in cols) + " |",
+           "|---" * (len(cols) + 1) + "|"]
+    vals = [[float(f(r)) for _, f in cols] for r in runs]
+    for i, v in enumerate(vals, 1):
+        out.append(f"| {i} | " + " | ".join(f"{x:.2f}" if x < 10 else f"{x:.0f}" for x in v)
+                   + " |")
+    med = np.median(np.asarray(vals), axis=0)
+    out.append("| **median** | " + " | ".join(f"{x:.2f}" if x < 10 else f"{x:.0f}"
+                                             for x in med) + " |")
+    return "\n".join(out)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--seconds", type=float, default=3.0, help="sweep length replayed")
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--qvga", action="store_true", help="320x240 instead of 640x480")
     ap.add_argument("--resolution", type=float, default=0.05, help="map cell size, m")
-    ap.add_argument("--period", type=float, default=0.2, help="comparator period, s")
+    ap.add_argument("--delta-period", type=float, default=0.03,
+                    help="mapper: shortest interval between two map deltas, s")
+    ap.add_argument("--period", type=float, default=0.03,
+                    help="comparator: shortest interval between two comparisons, s")
+    ap.add_argument("--repeats", type=int, default=1, help="runs (medians over them)")
     ap.add_argument("--timeout", type=float, default=30.0,
                     help="seconds to wait after the replay for the last changes")
-    ap.add_argument("--json", action="store_true", help="one JSON line instead of the table")
+    ap.add_argument("--json", action="store_true", help="JSON lines instead of the tables")
     a = ap.parse_args(argv)
-    with tempfile.TemporaryDirectory(prefix="octodiff-bench-") as d:
-        r = run(a.seconds, a.fps, not a.qvga, a.resolution, a.period, a.timeout, Path(d))
-    print(json.dumps(r) if a.json else table(r))
+    runs = []
+    for _ in range(max(1, a.repeats)):
+        with tempfile.TemporaryDirectory(prefix="octodiff-bench-") as d:
+            r = run(a.seconds, a.fps, not a.qvga, a.resolution, a.period, a.delta_period,
+                    a.timeout, Path(d))
+        runs.append(r)
+        if a.json:
+            print(json.dumps(r), flush=True)
+    if not a.json:
+        print(table(runs[-1]))
+        if len(runs) > 1:
+            print(f"\n{len(runs)} runs (the tables above: the last):\n")
+            print(summary(runs))
     return 0
 
 

@@ -4,7 +4,7 @@
    ``scenario-1`` with one box taken away and one added.
 2. The *model* map: a simulated arm sweep of the base scene, integrated directly into an
    :class:`OccupancyMap` and saved as ``model.bt``; the World Model starts with the base
-   scene's boxes (``objects.json``).
+   scene graph (``worldmodel.json``, made from the base scene).
 3. One Zenoh peer session on loopback (multicast scouting off, listening on a free
    ``127.0.0.1`` port so outside tools can connect), shared by the services, each with its
    own instance in its own thread: ``ingest``, ``mapper``, ``comparator``, ``clusterer``,
@@ -40,6 +40,12 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
+#: frames at the final pose after the sweep, paced over DWELL_WALL_S of wall time (several
+#: comparison cycles: the World Model's confirmation needs a change seen more than once)
+DWELL_FRAMES = 8
+DWELL_WALL_S = 2.0
+
+
 def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int = 0,
              timeout: float = 45.0, console: Any = None, rrd: Path | None = None
              ) -> dict[str, Any]:
@@ -52,7 +58,6 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
     from octodiff.common.keys import RobotKeys
     from octodiff.common.messages import DepthImage, TFMessage
     from octodiff.common.occupancy_map import OccupancyMap
-    from octodiff.common.worldmodel_messages import WorldObject
     from octodiff.services.base import Service, ServiceThread
     from octodiff.services.clusterer import ClustererService
     from octodiff.services.comparator import ComparatorService, ComparatorSettings
@@ -69,6 +74,7 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
     from octodiff.sim_feeds.scenarios import object_box, rack_scenarios, rack_search_region
     from octodiff.sim_feeds.scene import ObjectKind
     from octodiff.sim_feeds.trajectory import ArmSweep
+    from octodiff.sim_feeds.world_model import world_model_of
 
     def say(text: str) -> None:
         if console is not None:
@@ -108,15 +114,11 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
     model.save(model_path)
     say(f"[bold]model map[/]: {frames} frames of the base scene -> {model_path} "
         f"({len(model.leaves())} leaves, {time.perf_counter() - t0:.1f} s)")
-    objects = []
-    for o in sorted(base_boxes):
-        b = object_box(base, o)
-        objects.append(WorldObject(id=o, kind="box",
-                                   center=tuple((b[i] + b[i + 3]) / 2 for i in range(3)),
-                                   size=tuple(b[i + 3] - b[i] for i in range(3))
-                                   ).model_dump(mode="json"))
-    objects_path = out / "objects.json"
-    objects_path.write_text(json.dumps({"objects": objects}, indent=1), encoding="utf-8")
+    wm_path = out / "worldmodel.json"  # the planner's initial World Model: the base scene
+    world_model_of(base).save(wm_path)
+    store_path = out / "worldmodel.sqlite"
+    for suffix in ("", "-wal", "-shm"):  # a fresh model each run
+        Path(f"{store_path}{suffix}").unlink(missing_ok=True)
     rrd = rrd if rrd is not None else out / "demo.rrd"
     if rrd.exists():
         rrd.unlink()
@@ -129,7 +131,8 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
     cparams = {"search_region": list(region)}
     services: list[Service[Any, Any]] = [
         WorldModelService(WorldModelSettings(**{**common, "robot": None},
-                                             objects_file=str(objects_path)), session=session),
+                                             worldmodel_file=str(wm_path),
+                                             store=str(store_path)), session=session),
         VizService(VizSettings(**common, save=str(rrd)), session=session),
         ClustererService(ClustererService.Settings(**common, params=cparams), session=session),
         MapperService(MapperSettings(**common, resolution=resolution, delta_period=0.25,
@@ -159,7 +162,7 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
                 say(f"  [{colour}]{c.kind.value:9s}[/] at ({c.center[0]:+.2f}, "
                     f"{c.center[1]:+.2f}, {c.center[2]:+.2f}) m, {c.volume * 1e3:.1f} L, "
                     f"conf {c.confidence:.2f}  [dim](after {msg.scans} frames)[/]")
-        if msg.scans >= frames:
+        if msg.scans >= frames + DWELL_FRAMES:
             done.set()
 
     replica = None
@@ -177,17 +180,35 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
         session.put(rk.tf, encode(TFMessage(transforms=tuple(traj.static_transforms()),
                                             static=True)), encoding=enc)
         static = {(t.parent, t.child) for t in traj.static_transforms()}
-        n = 0
+        n, first_stamp, last = 0, None, None
         for f in seq:
+            first_stamp = f.stamp if first_stamp is None else first_stamp
+            last = f
             moving = tuple(t for t in f.transforms if (t.parent, t.child) not in static)
             session.put(rk.tf, encode(TFMessage(transforms=moving)), encoding=enc)
             session.put(rk.depth, encode(DepthImage(stamp=f.stamp, frame_id="camera",
                                                     depth=f.depth, intrinsics=f.intrinsics)),
                         encoding=enc)
             n += 1
+        assert last is not None and first_stamp is not None
+        # the robot then holds still at its last pose for a moment, as a real one would
+        # before leaving: the World Model confirms only changes seen over time
+        dt = (last.stamp - first_stamp) / max(n - 1, 1)
+        for i in range(1, DWELL_FRAMES + 1):
+            stamp = last.stamp + i * dt
+            moving = tuple(t.model_copy(update={"stamp": stamp}) for t in last.transforms
+                           if (t.parent, t.child) not in static)
+            session.put(rk.tf, encode(TFMessage(transforms=moving)), encoding=enc)
+            session.put(rk.depth, encode(DepthImage(stamp=stamp, frame_id="camera",
+                                                    depth=last.depth,
+                                                    intrinsics=last.intrinsics)),
+                        encoding=enc)
+            n += 1
+            time.sleep(DWELL_WALL_S / DWELL_FRAMES)
         say(f"[bold]replayed[/] {n} target frames; waiting for the last comparison")
         if not done.wait(timeout):
-            raise TimeoutError(f"no changes covering all {frames} frames within {timeout} s")
+            raise TimeoutError(f"no changes covering all {frames + DWELL_FRAMES} frames "
+                               f"within {timeout} s")
         with lock:
             msg = final["msg"]
         # the World Model gets that same message: wait until its revision settles
@@ -206,12 +227,15 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
             t.stop()
         close(session)
     wm = replica.model
-    say(f"[bold]World Model[/] revision {wm.revision}: " + ", ".join(
-        f"{o.id} {o.state}" for o in wm.objects.values() if o.state == "removed"
-        or o.kind == "unknown"))
+    events = [u.event.describe() for u in wm.recent() if u.event is not None]
+    say(f"[bold]World Model[/] revision {wm.revision}: " + ("; ".join(events) or "no update"))
     return {
         "changes": [c.contract() for c in msg.changes],
         "worldmodel_revision": wm.revision,
+        "worldmodel_updates": events,
+        "removed": sorted(n.id for n in wm.graph if n.state == "removed"),
+        "added": sorted(n.id for n in wm.graph if n.revision > 0 and n.state == "present"
+                        and n.name == "box"),
         "rrd": str(rrd.resolve()),
         "frames": frames,
         "resolution": resolution,
@@ -221,7 +245,8 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
 
 
 def demo(
-    out: Annotated[Path, typer.Option("--out", help="folder for model.bt, objects.json and "
+    out: Annotated[Path, typer.Option("--out", help="folder for model.bt, worldmodel.json, "
+                                                    "worldmodel.sqlite and "
                                                     "demo.rrd")] = Path("octodiff-demo"),
     frames: Annotated[int, typer.Option(help="frames per sweep (model and target)",
                                         min=4, max=900)] = 40,

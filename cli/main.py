@@ -5,13 +5,18 @@ from __future__ import annotations
 import typer
 
 from octodiff.cli import (
+    calibrate_cmd,
     compare_cmd,
     demo_cmd,
     eval_cmd,
     feed_cmd,
     map_cmd,
+    merge_cmd,
+    regions_cmd,
     service_cmd,
     sim_cmd,
+    view_cmd,
+    watch_cmd,
 )
 
 app = typer.Typer(
@@ -32,7 +37,15 @@ app.add_typer(sim_cmd.app, name="sim")
 app.command("record", short_help="Record live Zenoh keys into an MCAP file.")(feed_cmd.record)
 app.command("replay", short_help="Replay an MCAP recording onto its Zenoh keys.")(
     feed_cmd.replay)
+app.add_typer(calibrate_cmd.app, name="calibrate")
+app.command("merge", short_help="Fuse a feed's frames into one downsampled cloud in the world "
+            "frame.")(merge_cmd.merge)
 service_cmd.register(app)  # run, up, router, status, param
+app.add_typer(regions_cmd.app, name="regions")
+app.command("watch", short_help="A live terminal view of robots, services, changes and World "
+            "Model updates.")(watch_cmd.watch)
+app.command("view", short_help="Open a recording or a live stream in the Rerun viewer with "
+            "the project's blueprint.")(view_cmd.view)
 
 
 @app.command()

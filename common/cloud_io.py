@@ -440,6 +440,12 @@ def read_pcd_header(path: PathLike) -> PcdHeader:
         counts = counts or [1] * nf
         if not (len(sizes) == len(types) == len(counts) == nf):
             raise CloudFormatError(f"{p}: FIELDS/SIZE/TYPE/COUNT have different lengths")
+        _check_pcd_fields(p, fields, sizes, types, counts)
+        for name, value in (("WIDTH", width), ("HEIGHT", height), ("POINTS", n_points)):
+            if value is not None and value < 0:
+                raise CloudFormatError(f"{p}: PCD {name} {value} is negative")
+        if not all(math.isfinite(c) for c in (*vp_t, *vp_q)):
+            raise CloudFormatError(f"{p}: VIEWPOINT {(*vp_t, *vp_q)} is not finite")
         if width == 0 and height == 0:
             width, height = (n_points or 0), 1
         height = height or 1
@@ -474,6 +480,41 @@ def read_pcd_header(path: PathLike) -> PcdHeader:
     return header
 
 
+# What a PCD field may be (PCL's TYPE letter -> allowed SIZEs), as PCL and open3d read them.
+_PCD_TYPE_SIZES = {"F": (4, 8), "I": (1, 2, 4, 8), "U": (1, 2, 4, 8)}
+
+
+def _check_pcd_fields(
+    p: Path, fields: Sequence[str], sizes: Sequence[int], types: Sequence[str],
+    counts: Sequence[int],
+) -> None:
+    for name, size, kind, count in zip(fields, sizes, types, counts, strict=True):
+        allowed = _PCD_TYPE_SIZES.get(kind)
+        if allowed is None:
+            raise CloudFormatError(f"{p}: PCD field {name!r} has unknown TYPE {kind!r} "
+                                   "(expected F, I or U)")
+        if size not in allowed:
+            raise CloudFormatError(f"{p}: PCD field {name!r} of TYPE {kind} has SIZE {size} "
+                                   f"(allowed: {', '.join(map(str, allowed))})")
+        if count < 1:
+            raise CloudFormatError(f"{p}: PCD field {name!r} has COUNT {count} (must be >= 1)")
+
+
+def _count_tokens(f: Any, block: int = 1 << 20) -> int:
+    """Whitespace-separated tokens from ``f``'s position to its end, read in blocks (a
+    token cut by a block boundary counts once), so memory stays one block whatever the file."""
+    n = 0
+    prev_open = False  # the previous block ended inside a token
+    while True:
+        chunk = f.read(block)
+        if not chunk:
+            return n
+        n += len(chunk.split())
+        if prev_open and not chunk[:1].isspace():
+            n -= 1
+        prev_open = not chunk[-1:].isspace()
+
+
 def _check_pcd_payload(p: Path, f: Any, h: PcdHeader) -> None:
     """Raise if the data section is shorter than the header promises (open3d would silently
     return garbage points for a truncated ASCII file)."""
@@ -481,7 +522,7 @@ def _check_pcd_payload(p: Path, f: Any, h: PcdHeader) -> None:
     expected = h.points * h.point_step
     if h.data == "ascii":
         n_values = h.points * sum(h.counts)
-        n_tokens = len(f.read().split())
+        n_tokens = _count_tokens(f)
         if n_tokens < n_values:
             raise CloudFormatError(
                 f"{p}: truncated ASCII PCD: {n_tokens} values for {h.points} points "
@@ -527,8 +568,8 @@ def _read_ply_vertex_count(p: Path) -> int:
         raise CloudFormatError(f"{p}: PLY header has no end_header (corrupt or too long)")
     header_bytes = m.end()
     fmt = ""
-    # elements in file order: name, count, row size in bytes (None if it has list properties)
-    elements: list[tuple[str, int, int | None, list[str]]] = []
+    # elements in file order: name, count, smallest row size in bytes (lists taken empty)
+    elements: list[tuple[str, int, int, list[str]]] = []
     try:
         for raw in head[: m.start()].decode("ascii").splitlines()[1:]:
             tok = raw.split()
@@ -537,12 +578,17 @@ def _read_ply_vertex_count(p: Path) -> int:
             if tok[0] == "format":
                 fmt = tok[1]
             elif tok[0] == "element":
+                if not tok[2].isdigit():
+                    raise CloudFormatError(f"{p}: PLY element {tok[1]!r} count {tok[2]!r} is "
+                                           "not a non-negative integer")
                 elements.append((tok[1], int(tok[2]), 0, []))
             elif tok[0] == "property" and elements:
                 name, count, size, props = elements[-1]
                 if tok[1] == "list":
-                    size = None
-                elif size is not None:
+                    # a list is at least its length field (it may hold no items)
+                    _PLY_TYPE_SIZES[tok[3]]  # noqa: B018 - KeyError: unknown item type
+                    size += _PLY_TYPE_SIZES[tok[2]]
+                else:
                     size += _PLY_TYPE_SIZES[tok[1]]
                 elements[-1] = (name, count, size, [*props, tok[-1]])
             else:
@@ -570,13 +616,12 @@ def _read_ply_vertex_count(p: Path) -> int:
                 f"{p}: corrupt (truncated) ASCII PLY: {n_lines} data lines, {need} expected"
             )
     elif fmt in ("binary_little_endian", "binary_big_endian"):
-        sizes = [e[2] for e in upto]
-        if all(sz is not None for sz in sizes):
-            need = sum(e[1] * (e[2] or 0) for e in upto)
-            if remaining < need:
-                raise CloudFormatError(
-                    f"{p}: corrupt (truncated) binary PLY: {remaining} data bytes, {need} expected"
-                )
+        # with list properties this is a lower bound, still enough to refuse absurd counts
+        need = sum(e[1] * e[2] for e in upto)
+        if remaining < need:
+            raise CloudFormatError(
+                f"{p}: corrupt (truncated) binary PLY: {remaining} data bytes, {need} expected"
+            )
     else:
         raise CloudFormatError(f"{p}: unknown PLY format {fmt!r}")
     return n_vertex
@@ -588,12 +633,25 @@ def _o3d() -> Any:
     return o3d
 
 
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+_O3D_WHERE = re.compile(r"^.*\.(?:cpp|h):\d+: ", re.DOTALL)
+
+
+def _o3d_error(p: Path, e: Exception) -> CloudFormatError:
+    # open3d's message starts with the C++ function and source line; the reason follows
+    text = _O3D_WHERE.sub("", _ANSI.sub("", str(e))).strip()
+    return CloudFormatError(f"{p}: open3d cannot read it: {text[:300]}")
+
+
 def _read_o3d_cloud(p: Path) -> tuple[F32, U8 | None]:
     o3d = _o3d()
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        pc = o3d.t.io.read_point_cloud(
-            str(p), remove_nan_points=False, remove_infinite_points=False
-        )
+    try:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            pc = o3d.t.io.read_point_cloud(
+                str(p), remove_nan_points=False, remove_infinite_points=False
+            )
+    except RuntimeError as e:
+        raise _o3d_error(p, e) from None
     if "positions" not in pc.point:
         return np.zeros((0, 3), dtype=np.float32), None
     pts = np.ascontiguousarray(pc.point.positions.numpy(), dtype=np.float32)
@@ -689,12 +747,40 @@ def read_cloud(
 # Images
 
 
+#: Most pixels an image file may declare (8192 x 4096): checked in the header before the
+#: decoder allocates anything, so a few bytes claiming 100000 x 100000 cannot take 20 GB.
+MAX_IMAGE_PIXELS = 1 << 25
+
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _check_png_header(p: Path) -> None:
+    """Refuse a PNG whose IHDR declares no pixels or more than `MAX_IMAGE_PIXELS`
+    (files that are not PNG are left to the decoder)."""
+    with p.open("rb") as f:
+        head = f.read(33)  # signature, IHDR length + type, width, height, depth, colour type
+    if not head.startswith(_PNG_SIGNATURE):
+        return
+    if len(head) < 24 or head[12:16] != b"IHDR":
+        raise CloudFormatError(f"{p}: truncated or corrupt PNG (no IHDR chunk first)")
+    width, height = struct.unpack(">II", head[16:24])
+    if width == 0 or height == 0 or width * height > MAX_IMAGE_PIXELS:
+        raise CloudFormatError(
+            f"{p}: PNG declares {width} x {height} pixels (must be non-zero, at most "
+            f"{MAX_IMAGE_PIXELS} pixels)"
+        )
+
+
 def _read_image(path: PathLike) -> npt.NDArray[Any]:
     p = Path(path)
     _require_file(p)
+    _check_png_header(p)
     o3d = _o3d()
-    with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
-        img = o3d.t.io.read_image(str(p))
+    try:
+        with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
+            img = o3d.t.io.read_image(str(p))
+    except RuntimeError as e:
+        raise _o3d_error(p, e) from None
     if img.is_empty():
         raise CloudFormatError(f"{p}: not a readable PNG/JPEG image")
     arr: npt.NDArray[Any] = np.asarray(img.as_tensor().numpy())
@@ -797,18 +883,25 @@ def read_intrinsics_xml(
         if el is None or el.text is None:
             raise CloudFormatError(f"{p}: <{section}> has no <{tag}>")
         try:
-            return float(el.text)
+            value = float(el.text)
         except ValueError as e:
             raise CloudFormatError(f"{p}: <{section}><{tag}> is not a number") from e
+        if not math.isfinite(value):
+            raise CloudFormatError(f"{p}: <{section}><{tag}> is {value}, not a finite number")
+        return value
 
-    return Intrinsics(
-        width=width,
-        height=height,
-        fx=num("focal_length_x"),
-        fy=num("focal_length_y"),
-        cx=num("principal_point_x"),
-        cy=num("principal_point_y"),
-    )
+    fx, fy = num("focal_length_x"), num("focal_length_y")
+    cx, cy = num("principal_point_x"), num("principal_point_y")
+    return _intrinsics(p, width, height, fx, fy, cx, cy)
+
+
+def _intrinsics(p: Path, width: int, height: int, fx: float, fy: float, cx: float, cy: float
+                ) -> Intrinsics:
+    try:
+        return Intrinsics(width=width, height=height, fx=fx, fy=fy, cx=cx, cy=cy)
+    except ValueError as e:  # pydantic's ValidationError: a focal length <= 0
+        text = " ".join(str(e).split())
+        raise CloudFormatError(f"{p}: not valid intrinsics: {text[:300]}") from None
 
 
 def read_intrinsics_matrix(path: PathLike, *, width: int, height: int) -> Intrinsics:
@@ -822,7 +915,8 @@ def read_intrinsics_matrix(path: PathLike, *, width: int, height: int) -> Intrin
         raise CloudFormatError(f"{p}: not a 3x3 matrix ({e})") from e
     if k.shape != (3, 3) or not np.all(np.isfinite(k)):
         raise CloudFormatError(f"{p}: expected a 3x3 camera matrix, got shape {k.shape}")
-    return Intrinsics(width=width, height=height, fx=k[0, 0], fy=k[1, 1], cx=k[0, 2], cy=k[1, 2])
+    return _intrinsics(p, width, height, float(k[0, 0]), float(k[1, 1]), float(k[0, 2]),
+                       float(k[1, 2]))
 
 
 IntrinsicsSpec: TypeAlias = Intrinsics | str | os.PathLike[str]
@@ -908,7 +1002,11 @@ def read_tum_list(path: PathLike) -> tuple[F64, list[str]]:
     _require_file(p)
     stamps: list[float] = []
     names: list[str] = []
-    for lineno, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1):
+    try:
+        text = p.read_text(encoding="utf-8")
+    except UnicodeDecodeError as e:
+        raise CloudFormatError(f"{p}: not a text file (byte {e.start} is not UTF-8)") from None
+    for lineno, line in enumerate(text.splitlines(), 1):
         line = line.strip()
         if not line or line.startswith("#"):
             continue
@@ -918,7 +1016,9 @@ def read_tum_list(path: PathLike) -> tuple[F64, list[str]]:
         try:
             stamps.append(float(parts[0]))
         except ValueError as e:
-            raise CloudFormatError(f"{p}:{lineno}: bad timestamp {parts[0]!r}") from e
+            raise CloudFormatError(f"{p}:{lineno}: bad timestamp {parts[0][:40]!r}") from e
+        if not math.isfinite(stamps[-1]):
+            raise CloudFormatError(f"{p}:{lineno}: timestamp {parts[0][:40]!r} is not finite")
         names.append(parts[1])
     return np.asarray(stamps, dtype=np.float64), names
 

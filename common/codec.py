@@ -570,14 +570,22 @@ def _unpack(data: bytes | bytearray | memoryview, max_bytes: int) -> Any:
         )
     except _TooMany:
         raise DecodeError(f"more than {MAX_ITEMS} array/map elements") from None
-    except msgpack.ExtraData:
-        raise DecodeError("trailing bytes after the message") from None
+    except msgpack.ExtraData as e:
+        extra = len(e.extra)
+        raise DecodeError(f"{extra} trailing bytes after the message (it ends at byte "
+                          f"{len(data) - extra} of {len(data)})") from None
     except msgpack.StackError:
         raise DecodeError("nested too deeply for msgpack") from None
     except UnicodeDecodeError:
         raise DecodeError("a string is not valid UTF-8") from None
-    except Exception as e:  # FormatError, truncation, limits, bad map keys: hostile input
-        raise DecodeError(f"malformed msgpack: {e}") from None
+    except msgpack.FormatError:
+        raise DecodeError("malformed msgpack: a reserved or invalid type byte") from None
+    except Exception as e:  # truncation, limits, bad map keys: hostile input
+        text = str(e)
+        if "incomplete input" in text:
+            raise DecodeError(f"malformed msgpack: truncated, the {len(data)}-byte payload "
+                              "ends inside a value") from None
+        raise DecodeError(f"malformed msgpack: {_printable(text, 200)}") from None
     _check_tree(obj)
     return obj
 
@@ -603,14 +611,22 @@ def _header(obj: Any, expected: type[Message] | None) -> type[Message]:
     return cls
 
 
+def _printable(text: str, limit: int) -> str:
+    """``text`` for a log line: non-printable characters escaped, at most ``limit`` chars."""
+    if not text.isprintable():
+        text = text.encode("unicode_escape").decode("ascii")
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} chars)"
+
+
 def summarize_validation_error(e: ValidationError, limit: int = 3, root: str = "(message)") -> str:
     """The first ``limit`` errors of a validation as one line, ``field.path: message; ...``
     (``root`` names an error on the whole object)."""
     parts = []
     errs = e.errors(include_url=False, include_input=False)
     for err in errs[:limit]:
-        loc = ".".join(str(x) for x in err.get("loc", ())) or root
-        parts.append(f"{loc}: {err.get('msg', 'invalid')}")
+        # a location part may be a hostile key (an unknown field named by the sender)
+        loc = ".".join(_printable(str(x), 64) for x in err.get("loc", ())) or root
+        parts.append(f"{loc}: {_printable(str(err.get('msg', 'invalid')), 300)}")
     more = f" (+{len(errs) - limit} more)" if len(errs) > limit else ""
     return "; ".join(parts) + more
 

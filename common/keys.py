@@ -102,9 +102,7 @@ SENSOR_STREAMS = frozenset({"camera/depth", "camera/color", "cloud"})
 
 
 #: Message types that later work will add (named here so the table says what goes where).
-PLANNED = frozenset({
-    "octodiff.WorldModelNotify",
-})
+PLANNED: frozenset[str] = frozenset()
 
 TOPICS: tuple[TopicSpec, ...] = (
     TopicSpec("camera/depth", "robot", "camera/depth", "pub/sub", "octodiff.DepthImage",
@@ -150,17 +148,18 @@ TOPICS: tuple[TopicSpec, ...] = (
               "every service (liveliness token)", "supervisors, planner",
               "present while the service runs"),
     TopicSpec("worldmodel/state", "worldmodel", "state", "queryable",
-              "octodiff.WorldModelState", "planner", "robots (at mission start)",
-              "full scene graph, with its version"),
+              "octodiff.WorldModelState", "planner", "robots (at mission start), tools",
+              "the whole scene graph at its revision; `?since=N`: the `WorldModelDelta` of "
+              "what came after revision N (the state if N is too old)"),
     TopicSpec("worldmodel/delta", "worldmodel", "delta", "pub/sub", "octodiff.WorldModelDelta",
               "planner (worldmodel service)", "robots (replicas), viewer",
-              "updates from one revision to the next (a gap: query the state)"),
-    TopicSpec("worldmodel/updates", "worldmodel", "updates", "pub/sub",
-              "octodiff.WorldModelUpdate", "robots (worldmodel sync)", "planner",
-              "proposed partial updates from one robot"),
+              "accepted partial updates, revision after revision, each durable before it is "
+              "sent (a gap: query `state?since=<own revision>`)"),
     TopicSpec("worldmodel/notify", "worldmodel", "notify", "pub/sub",
-              "octodiff.WorldModelNotify", "planner", "robots, viewer",
-              "new World Model version (id, region) without the data"),
+              "octodiff.Notification", "planner (worldmodel service)",
+              "operators (`octodiff watch`), viewer",
+              "what needs a human: pallet out of its area, obstacle in the aisle, person "
+              "seen"),
 )
 
 _BY_NAME = {t.name: t for t in TOPICS}
@@ -337,10 +336,6 @@ class WorldModelKeys:
     @property
     def delta(self) -> str:
         return self._k("worldmodel/delta")
-
-    @property
-    def updates(self) -> str:
-        return self._k("worldmodel/updates")
 
     @property
     def notify(self) -> str:

@@ -16,6 +16,7 @@ merged it into a coarser leaf with changed neighbours (the merge changes no valu
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterable
 
 import numpy as np
@@ -24,9 +25,10 @@ import numpy.typing as npt
 from octodiff.common.leaves import LeafSet, prune_leaves
 from octodiff.common.map_messages import MapDelta
 from octodiff.common.occupancy_map import OccupancyMap
-from octodiff.common.octree_keys import KEY_OFFSET
+from octodiff.common.octree_keys import KEY_OFFSET, keys_to_morton
 
-__all__ = ["MapReplica", "block_ids", "block_min_keys", "delta_leaves", "make_delta"]
+__all__ = ["MapReplica", "block_ids", "block_min_keys", "check_delta", "delta_leaves",
+           "make_delta"]
 
 BLOCK_DEPTH = 13
 _M13 = np.uint64(0x1FFF)
@@ -84,6 +86,50 @@ def make_delta(m: OccupancyMap, blocks: U64, *, seq: int, stamp: float, scans: i
                     keys=lv.keys, depth=lv.depth, log_odds=lv.log_odds)
 
 
+def check_delta(delta: MapDelta) -> LeafSet:
+    """The leaves of ``delta`` after checking what a replica relies on (``ValueError``
+    naming the first problem): a usable resolution, block ids of 39 bits, leaf depths
+    13..16 with no key bits below the depth, every leaf inside a listed block, and no two
+    leaves overlapping. A delta that passes replaces exactly the blocks it lists."""
+    res = delta.resolution
+    if not (math.isfinite(res * (1 << 16)) and math.isfinite(1.0 / res)):
+        raise ValueError(f"delta resolution {res} is out of range")
+    blocks = delta.blocks
+    high = np.flatnonzero(blocks >> np.uint64(39))
+    if high.size:
+        raise ValueError(f"block id {int(blocks[high[0]])} (blocks[{int(high[0])}]) has bits "
+                         "above the 39 of a block id")
+    keys, depth = delta.keys, delta.depth
+    if depth.size == 0:
+        return LeafSet(res, keys, depth, delta.log_odds)
+    if int(depth.min()) < BLOCK_DEPTH or int(depth.max()) > 16:
+        raise ValueError("delta leaves must have depth 13..16 (inside one block)")
+    low = np.left_shift(1, 16 - depth.astype(np.int64)) - 1
+    stray = np.flatnonzero(np.any(keys.astype(np.int64) & low[:, None], axis=1))
+    if stray.size:
+        i = int(stray[0])
+        raise ValueError(f"leaf {i}: key {keys[i].tolist()} has bits set below its depth "
+                         f"{int(depth[i])}")
+    ids = block_ids(keys)
+    outside = np.flatnonzero(~np.isin(ids, blocks))
+    if outside.size:
+        i = int(outside[0])
+        raise ValueError(f"leaf {i} lies in block {int(ids[i])}, which the delta does not list "
+                         f"({outside.size} such leaves)")
+    codes = keys_to_morton(keys)
+    order = np.argsort(codes, kind="stable")
+    codes = codes[order]
+    # a leaf of depth d spans 8^(16 - d) Morton codes from its own; sorted, none may reach
+    # the next one (equal codes are duplicates)
+    ends = codes + np.left_shift(np.uint64(1),
+                                 (3 * (16 - depth[order].astype(np.int64))).astype(np.uint64))
+    clash = np.flatnonzero(ends[:-1] > codes[1:])
+    if clash.size:
+        a, b = int(order[clash[0]]), int(order[clash[0] + 1])
+        raise ValueError(f"leaves {a} and {b} overlap ({clash.size} overlapping pairs)")
+    return LeafSet(res, keys, depth, delta.log_odds)
+
+
 class MapReplica:
     """A copy of a remote map built from its deltas (and optionally a snapshot first).
 
@@ -120,14 +166,16 @@ class MapReplica:
             self._blocks[int(b)] = (keys[s:e], depth[s:e], vals[s:e])
 
     def apply(self, delta: MapDelta) -> bool:
+        """Replace the listed blocks with the delta's leaves. A delta that is not
+        self-consistent (see :func:`check_delta`) raises ``ValueError`` and changes nothing."""
+        if self.resolution is not None and abs(self.resolution - delta.resolution) > 1e-9:
+            return False
+        leaves = check_delta(delta)
         if self.resolution is None:
             self.resolution = delta.resolution
-        elif abs(self.resolution - delta.resolution) > 1e-9:
-            return False
         if self.seq and delta.seq != self.seq + 1:
             self.gaps += 1
-        self._put(LeafSet(delta.resolution, delta.keys, delta.depth, delta.log_odds),
-                  delta.blocks.tolist())
+        self._put(leaves, delta.blocks.tolist())
         self.seq, self.scans, self.stamp = delta.seq, delta.scans, delta.stamp
         self.applied += 1
         self._cache = None
@@ -136,19 +184,19 @@ class MapReplica:
     def load_leaves(self, leaves: LeafSet, max_pieces: int = 4_000_000) -> None:
         """Replace the content with ``leaves`` (a snapshot); coarse leaves are split into
         blocks (``ValueError`` beyond ``max_pieces`` blocks)."""
-        self.resolution = leaves.resolution
-        self._blocks.clear()
         fine = leaves.depth >= BLOCK_DEPTH
+        # counted before anything is built or cleared: a refused snapshot changes nothing
+        per_leaf = np.left_shift(1, BLOCK_DEPTH - leaves.depth[~fine].astype(np.int64))
+        total = float(np.sum(per_leaf.astype(np.float64) ** 3))
+        if total > max_pieces:
+            raise ValueError(f"snapshot too coarse to split into blocks ({total:.0f} blocks, "
+                             f"at most {max_pieces})")
         parts_k = [leaves.keys[fine]]
         parts_d = [leaves.depth[fine]]
         parts_v = [leaves.log_odds[fine]]
-        total = 0
         for k, d, v in zip(leaves.keys[~fine], leaves.depth[~fine], leaves.log_odds[~fine],
                            strict=True):
             n = 1 << (BLOCK_DEPTH - int(d))
-            total += n**3
-            if total > max_pieces:
-                raise ValueError("snapshot too coarse to split into blocks")
             g = np.arange(n, dtype=np.int64) * 8
             gx, gy, gz = np.meshgrid(g, g, g, indexing="ij")
             off = np.stack([gx.ravel(), gy.ravel(), gz.ravel()], axis=1)
@@ -157,6 +205,8 @@ class MapReplica:
             parts_v.append(np.full(n**3, v, np.float32))
         ls = LeafSet(leaves.resolution, np.concatenate(parts_k), np.concatenate(parts_d),
                      np.concatenate(parts_v))
+        self.resolution = leaves.resolution
+        self._blocks.clear()
         self._put(ls, [])
         self._cache = None
 

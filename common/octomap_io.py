@@ -15,6 +15,7 @@ Parsing and emitting run in numba kernels with explicit stacks (the tree is at m
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -164,6 +165,9 @@ def _parse_header(data: bytes, pos: int, kind: str) -> _Header:
         raise OctomapFormatError(f".{kind} header res {res_tok[:40]!r} is not a number") from None
     if not np.isfinite(res) or res <= 0.0:
         raise OctomapFormatError(f".{kind} header res {res_tok[:40]!r} must be positive and finite")
+    if not (math.isfinite(res * (1 << TREE_DEPTH)) and math.isfinite(1.0 / res)):
+        # the tree's extent (2^16 cells) and the coordinate-to-key scale must be finite
+        raise OctomapFormatError(f".{kind} header res {res_tok[:40]!r} is out of range")
     return _Header(tree_id, int(size_tok), res, data_start)
 
 
@@ -412,6 +416,13 @@ def read_octomap(
         # Gather each leaf's 4 value bytes (little-endian float32, as written on x86).
         raw = arr[offs[:, None] + np.arange(4)]
         log_odds = np.ascontiguousarray(raw).view("<f4").reshape(-1).astype(np.float32)
+        bad = np.flatnonzero(~np.isfinite(log_odds))
+        if bad.size:
+            i = int(bad[0])
+            raise OctomapFormatError(
+                f".ot leaf {i} (at data byte {int(offs[i]) - hdr.data_start}) has log-odds "
+                f"{log_odds[i]}; {bad.size} leaves are not finite"
+            )
         if extra:
             colors = np.ascontiguousarray(arr[offs[:, None] + np.arange(4, 7)])
     leaves = LeafSet(

@@ -25,6 +25,8 @@ from __future__ import annotations
 import enum
 import json
 import math
+import os
+import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,6 +37,7 @@ import numpy.typing as npt
 import yaml
 from pydantic import (
     BaseModel,
+    BeforeValidator,
     ConfigDict,
     Field,
     FiniteFloat,
@@ -51,17 +54,38 @@ __all__ = [
     "RegionModel",
     "RegionsFileError",
     "SearchRegion",
+    "find_region_id",
     "format_validation_error",
     "load_regions",
+    "parse_box",
+    "region_from_box",
     "save_regions",
 ]
 
-Vec3 = tuple[FiniteFloat, FiniteFloat, FiniteFloat]
-PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False)]
+
+
+def _not_bool(value: Any) -> Any:
+    # pydantic would take true as 1; YAML reads yes/no/on/off as booleans, so an id "no"
+    # or a coordinate "on" would silently become 0 or 1
+    if isinstance(value, bool):
+        raise ValueError(f"{str(value).lower()} is a boolean, not a number or id (quote it "
+                         "if it is a name)")
+    return value
+
+
+NotBool = BeforeValidator(_not_bool)
+Number = Annotated[FiniteFloat, NotBool]
+Vec3 = tuple[Number, Number, Number]
+PositiveFloat = Annotated[float, Field(gt=0.0, allow_inf_nan=False), NotBool]
 Size3 = tuple[PositiveFloat, PositiveFloat, PositiveFloat]
 RegionId = str | int
 
 REGION_SUFFIXES = (".yaml", ".yml", ".json")
+#: Largest regions file read (a file of 100 000 regions is ~10 MB of YAML).
+MAX_REGIONS_FILE_BYTES = 64 * 1024 * 1024
+# libyaml when present: it caps nesting (1000 levels) where the pure-Python composer recurses
+# into RecursionError, and it is fast on pathological input
+_YAML_LOADER: Any = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
 
 class RegionsFileError(ValueError):
@@ -74,8 +98,15 @@ def _loc(loc: Sequence[int | str]) -> str:
         if isinstance(part, int):
             out += f"[{part}]"
         else:
-            out += f".{part}" if out else str(part)
+            text = _printable(str(part), 64)  # an unknown key is whatever the file says
+            out += f".{text}" if out else text
     return out or "(top level)"
+
+
+def _printable(text: str, limit: int) -> str:
+    if not text.isprintable():
+        text = text.encode("unicode_escape").decode("ascii")
+    return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} chars)"
 
 
 def format_validation_error(e: ValidationError) -> str:
@@ -141,11 +172,11 @@ class Region(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    id: RegionId
+    id: Annotated[RegionId, NotBool]
     center: Vec3
     size: Size3
     expect: Expect
-    yaw: FiniteFloat = Field(0.0, description="rotation about +z, radians (0: axis-aligned)")
+    yaw: Number = Field(0.0, description="rotation about +z, radians (0: axis-aligned)")
 
     @property
     def volume(self) -> float:
@@ -271,9 +302,13 @@ class RegionModel(BaseModel):
     @classmethod
     def from_text(cls, text: str, fmt: str = "yaml", name: str = "regions") -> RegionModel:
         try:
-            data = json.loads(text) if fmt == "json" else yaml.safe_load(text)
-        except (json.JSONDecodeError, yaml.YAMLError) as e:
-            raise RegionsFileError(f"{name}: not valid {fmt.upper()}: {_one_line(e)}") from None
+            data = json.loads(text) if fmt == "json" else yaml.load(text, Loader=_YAML_LOADER)
+        except (ValueError, yaml.YAMLError) as e:  # ValueError: JSON, or an int of 5000 digits
+            raise RegionsFileError(f"{name}: not valid {fmt.upper()}: "
+                                   f"{_printable(_one_line(e), 300)}") from None
+        except RecursionError:
+            raise RegionsFileError(f"{name}: not valid {fmt.upper()}: nested too deeply"
+                                   ) from None
         if not isinstance(data, dict):
             raise RegionsFileError(
                 f"{name}: expected a mapping with 'regions' (and optional 'search_region'), "
@@ -285,14 +320,28 @@ class RegionModel(BaseModel):
             raise RegionsFileError(f"{name}: {format_validation_error(e)}") from None
 
     def save(self, path: str | Path) -> None:
+        """Write the file whole or not at all (a temporary file renamed over it), so a failed
+        write never leaves a half-written regions file behind."""
         p = Path(path)
-        p.write_text(self.to_text(_format_of(p)))
+        text = self.to_text(_format_of(p))
+        fd, tmp = tempfile.mkstemp(prefix=f".{p.name}.", dir=p.parent if str(p.parent) else ".")
+        try:
+            with os.fdopen(fd, "w", encoding="utf-8") as f:
+                f.write(text)
+            os.replace(tmp, p)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
 
     @classmethod
     def load(cls, path: str | Path) -> RegionModel:
         p = Path(path)
         fmt = _format_of(p)
         try:
+            size = p.stat().st_size
+            if size > MAX_REGIONS_FILE_BYTES:
+                raise RegionsFileError(f"{p}: {size} bytes, more than the limit "
+                                       f"{MAX_REGIONS_FILE_BYTES} of a regions file")
             text = p.read_text()
         except (OSError, UnicodeDecodeError) as e:
             raise RegionsFileError(f"{p}: cannot read: {_one_line(e)}") from None
@@ -310,6 +359,50 @@ def _format_of(path: Path) -> str:
             f"{path}: regions file must end in .yaml, .yml or .json, got {suffix or 'no suffix'!r}"
         )
     return "json" if suffix == ".json" else "yaml"
+
+
+def parse_box(box: str | Sequence[float]) -> tuple[Vec3, Vec3]:
+    """``"x0,y0,z0,x1,y1,z1"`` (or six numbers) as ``(min, max)``; ``ValueError`` naming what
+    is wrong (count, a non-number, an axis where max does not exceed min)."""
+    parts: list[str | float] = list(box.replace(",", " ").split() if isinstance(box, str)
+                                     else box)
+    if len(parts) != 6:
+        raise ValueError(f"a box is 6 numbers x0,y0,z0,x1,y1,z1, got {len(parts)}")
+    vals: list[float] = []
+    for i, v in enumerate(parts):
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            raise ValueError(f"box value {i + 1} ({v!r}) is not a number") from None
+        if not math.isfinite(f):
+            raise ValueError(f"box value {i + 1} ({v!r}) is not finite")
+        vals.append(f)
+    bad = [a for a, lo, hi in zip("xyz", vals[:3], vals[3:], strict=True) if not hi > lo]
+    if bad:
+        raise ValueError(f"box max must exceed min on every axis (not on {','.join(bad)}): "
+                         f"min {vals[:3]} max {vals[3:]}")
+    return (vals[0], vals[1], vals[2]), (vals[3], vals[4], vals[5])
+
+
+def region_from_box(region_id: RegionId, box: str | Sequence[float], expect: Expect | str,
+                    yaw: float = 0.0) -> Region:
+    """The region whose (unrotated) bounds are ``box`` (see :func:`parse_box`)."""
+    lo, hi = parse_box(box)
+    center = tuple(0.5 * (a + b) for a, b in zip(lo, hi, strict=True))
+    size = tuple(b - a for a, b in zip(lo, hi, strict=True))
+    try:
+        return Region(id=region_id, center=center, size=size, expect=Expect(expect), yaw=yaw)
+    except ValidationError as e:
+        raise ValueError(format_validation_error(e)) from None
+
+
+def find_region_id(model: RegionModel, text: str) -> RegionId | None:
+    """The id in ``model`` written ``text`` (ids may be ints in a file, always text on a
+    command line), or ``None``."""
+    for rid in model.ids():
+        if str(rid) == text:
+            return rid
+    return None
 
 
 def load_regions(path: str | Path) -> RegionModel:

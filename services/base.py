@@ -688,6 +688,13 @@ class Service(Generic[S, P]):
         name = f"timer:{getattr(fn, '__name__', 'fn')}"
         self._timers.append(_Timer(period, fn, _Stats(name, "in"), time.monotonic() + period))
 
+    def queued(self, key: str) -> int:
+        """Messages waiting in the queue of this service's subscription(s) on ``key``: a
+        handler can leave work to the next message that would redo it (coalescing)."""
+        k = self.resolve_key(key)
+        with self._inbox.cond:
+            return sum(len(s.queue) for s in self._subs if s.key == k)
+
     def set_metric(self, name: str, value: float) -> None:
         """A service-specific number reported in the status (``cycle_ms``, ``leaves``)."""
         with self._lock:

@@ -3,16 +3,26 @@
 The model is an OctoMap file (``model_file``, ``.bt`` / ``.ot``: mode 1, map vs map) or a
 regions file (``regions_file``, YAML/JSON: mode 2). The target is a :class:`MapReplica` kept
 from ``map/delta``; at start (``sync_on_start``) and whenever a delta is missing (a ``seq``
-gap) it is re-synced from the mapper's ``map/full`` snapshot. At most every ``period``
-seconds, and only if the replica changed, the comparison runs and an
-:class:`InconsistentCellsMessage` goes out on ``cells``. The live parameters are the
-:class:`ComparisonParams` (thresholds, search region, window), changed at runtime.
+gap) it is re-synced from the mapper's ``map/full`` snapshot. The comparison runs as soon as
+the replica changed (a delta, a re-sync, a parameter change) and an
+:class:`InconsistentCellsMessage` goes out on ``cells``; ``period`` is only a rate cap, counted
+from the end of the previous cycle, and deltas already queued behind the one just applied
+are applied first (at most ``MAX_HOLD_S``), so deltas that arrive during a cycle coalesce into
+the next one and the comparator never falls behind the mapper.
+The live parameters are the
+:class:`ComparisonParams` (thresholds, search region, window), changed at runtime, plus, in
+mode 2, ``regions``: the whole regions model (``search_region`` + ``regions``), starting as the
+file's. Replacing it (``octodiff regions add|remove FILE --robot R`` puts the edited file
+there) takes effect at the next cycle without a restart; the ``params/comparator`` queryable
+answers the regions in use (the viz service shows them from there).
 """
 
 from __future__ import annotations
 
 import time
+from typing import Any
 
+import zenoh
 from pydantic import Field, model_validator
 
 from octodiff.common.change_detection import compare_maps, compare_regions
@@ -27,7 +37,18 @@ from octodiff.common.octomap_io import load_octomap, read_octomap
 from octodiff.common.regions import RegionModel, load_regions
 from octodiff.services.base import Service, ServiceSettings
 
-__all__ = ["ComparatorService", "ComparatorSettings"]
+#: Longest a change waits for a comparison because more deltas keep queueing.
+MAX_HOLD_S = 0.25
+
+__all__ = ["ComparatorParams", "ComparatorService", "ComparatorSettings", "regions_in_use"]
+
+
+class ComparatorParams(ComparisonParams):
+    """The comparison thresholds plus the regions model of mode 2 (``None`` in mode 1)."""
+
+    regions: RegionModel | None = Field(
+        None, description="mode 2: the regions model in use (search_region + regions); "
+        "replace it to change the regions at runtime")
 
 
 class ComparatorSettings(ServiceSettings):
@@ -45,11 +66,25 @@ class ComparatorSettings(ServiceSettings):
         return self
 
 
-class ComparatorService(Service[ComparatorSettings, ComparisonParams]):
+class ComparatorService(Service[ComparatorSettings, ComparatorParams]):
     name = "comparator"
     Settings = ComparatorSettings
-    Params = ComparisonParams
+    Params = ComparatorParams
     scope_kind = "robot"
+
+    def __init__(self, settings: ComparatorSettings | None = None, *,
+                 session: zenoh.Session | None = None) -> None:
+        s = settings if settings is not None else ComparatorSettings.load()
+        if isinstance(s, ComparatorSettings) and s.regions_file is not None \
+                and "regions" not in s.params:
+            # the file is the initial value of the live `regions`, so the params queryable
+            # always tells what is in use (a `regions` given in `params` wins over the file)
+            regions = load_regions(s.regions_file).model_dump(mode="json")
+            s = s.model_copy(update={"params": {**s.params, "regions": regions}})
+        super().__init__(s, session=session)
+        if self.settings.model_file is not None and self.params.regions is not None:
+            raise ValueError("comparator: `regions` is for mode 2 (regions_file); this one "
+                             "compares against model_file")
 
     def setup(self) -> None:
         rk = self.keys
@@ -59,8 +94,9 @@ class ComparatorService(Service[ComparatorSettings, ComparisonParams]):
         if s.model_file is not None:
             self.model = load_octomap(s.model_file).leaves
         else:
-            assert s.regions_file is not None
-            self.model = load_regions(s.regions_file)
+            assert self.params.regions is not None
+            self.model = self.params.regions.model_copy(deep=True)
+            self.set_metric("regions", len(self.model.regions))
         self.replica = MapReplica()
         self.dirty = False
         self.cycles = 0
@@ -68,14 +104,20 @@ class ComparatorService(Service[ComparatorSettings, ComparisonParams]):
         self.cells_key = rk.cells
         self.declare_publisher(self.cells_key)
         self.subscribe(rk.map_delta, MapDelta, self.on_delta)
-        self.every(s.period, self.compare)
+        self._next_compare = 0.0  # monotonic time the rate cap allows the next cycle
+        self._dirty_seen: float | None = None  # when a pending change was first seen
+        self.delta_key = rk.map_delta
+        # the trailing edge of the rate cap: a timer a few times finer than the cap
+        self.every(min(max(s.period / 4, 0.005), 0.1), self._compare_if_due)
         if s.sync_on_start:
             self.sync()
 
     def set_regions(self, regions: RegionModel) -> None:
-        """Replace the regions model (mode 2) while running (call in the service thread)."""
-        self.model = regions
-        self.dirty = True
+        """Replace the regions model (mode 2) while running (call in the service thread; from
+        elsewhere put ``{"regions": ...}`` on ``params/comparator``)."""
+        ok, err = self.apply_params({"regions": regions.model_dump(mode="json")})
+        if not ok:
+            raise ValueError(err)
 
     def sync(self) -> bool:
         """Load the replica from the mapper's ``map/full`` (True if a snapshot came)."""
@@ -112,11 +154,31 @@ class ComparatorService(Service[ComparatorSettings, ComparisonParams]):
         if gap:
             self.set_metric("delta_gaps", self.replica.gaps)
             self.sync()
+        self._compare_if_due()
+
+    def _compare_if_due(self) -> None:
+        if not self.dirty:
+            return
+        now = time.monotonic()
+        if self._dirty_seen is None:
+            self._dirty_seen = now
+        if now < self._next_compare:
+            return
+        if now < self._dirty_seen + MAX_HOLD_S and self.queued(self.delta_key):
+            return  # the next delta's cycle covers this one's changes too
+        self.compare()
 
     def compare(self) -> None:
         if not self.dirty:
             return
         self.dirty = False
+        self._dirty_seen = None
+        try:
+            self._compare()
+        finally:
+            self._next_compare = time.monotonic() + self.settings.period
+
+    def _compare(self) -> None:
         t0 = time.perf_counter()
         target = self.replica.to_leaves()
         if len(target) == 0:
@@ -134,5 +196,21 @@ class ComparatorService(Service[ComparatorSettings, ComparisonParams]):
         self.set_metric("cycles", self.cycles)
         self.set_metric("cells", len(cells))
 
-    def on_params(self, old: ComparisonParams, new: ComparisonParams) -> None:
+    def on_params(self, old: ComparatorParams, new: ComparatorParams) -> None:
+        if new.regions != old.regions:
+            if not isinstance(self.model, RegionModel):
+                raise ValueError("`regions` is for mode 2 (regions_file); this comparator "
+                                 "compares against model_file")
+            if new.regions is None:
+                raise ValueError("mode 2 needs a regions model (got none)")
+            # a copy: the params snapshot stays as it was validated
+            self.model = new.regions.model_copy(deep=True)
+            self.set_metric("regions", len(self.model.regions))
+            self.log.info("regions replaced: %d region(s)", len(self.model.regions))
         self.dirty = True
+
+
+def regions_in_use(values: dict[str, Any]) -> RegionModel | None:
+    """The regions model in a comparator's :class:`ParamState` values (``None``: mode 1)."""
+    raw = values.get("regions")
+    return None if raw is None else RegionModel.model_validate(raw)

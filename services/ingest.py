@@ -29,10 +29,12 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from pathlib import Path
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field
 
+from octodiff.common.calibration import load_calibration
 from octodiff.common.camera import Intrinsics, transform_points
 from octodiff.common.frames import FrameTree, FrameTreeError
 from octodiff.common.keys import RobotKeys
@@ -60,6 +62,9 @@ class IngestSettings(ServiceSettings):
     pending_frames: int = Field(64, ge=0, le=10_000)
     pending_timeout: float = Field(1.0, gt=0)
     queue_size: int = Field(256, ge=1, le=1_000_000)
+    #: a hand-eye calibration file (`octodiff calibrate solve`): its edge (``ee -> camera``)
+    #: is a static transform that replaces the one the robot broadcasts on ``tf``
+    calibration_file: Path | None = None
 
 
 def subsample_depth(depth: np.ndarray, k: Intrinsics, stride: int
@@ -83,6 +88,11 @@ class IngestService(Service[IngestSettings, IngestParams]):
     def setup(self) -> None:
         s = self.settings
         self.tree = FrameTree(cache_time=s.tf_cache, tolerance=s.tf_tolerance)
+        self.calibrated_edge: tuple[str, str] | None = None
+        if s.calibration_file is not None:
+            cal = load_calibration(s.calibration_file)
+            self.tree.set_static_transform(cal)
+            self.calibrated_edge = (cal.parent, cal.child)
         self.skipped = 0
         self.published = 0
         self.tf_rejected = 0
@@ -100,6 +110,8 @@ class IngestService(Service[IngestSettings, IngestParams]):
 
     def on_tf(self, msg: TFMessage, key: str) -> None:
         for t in msg.transforms:
+            if (t.parent, t.child) == self.calibrated_edge:
+                continue  # the calibration file wins over what the robot broadcasts
             try:
                 self.tree.set_transform(t, static=msg.static)
             except FrameTreeError as e:

@@ -1,50 +1,145 @@
-"""`worldmodel`: the planner's authoritative (minimal) World Model, and robots' replicas.
+"""`worldmodel`: the planner's authoritative World Model, and the robots' replicas.
 
-The service (scope ``worldmodel``) holds a :class:`MinimalWorldModel` (initial objects from
-``objects_file``: YAML/JSON list of :class:`WorldObject`), listens to every robot's
-``changes`` (``octodiff/<fleet>/*/changes``), turns each :class:`ChangeReports` into
-:class:`WorldModelUpdate` s (object added / removed / moved, one revision each), publishes
-them as one :class:`WorldModelDelta` on ``worldmodel/delta`` and answers
-``worldmodel/state`` with the whole :class:`WorldModelState`.
+The service (scope ``worldmodel``):
 
-:class:`WorldModelReplica` is the robot side: it subscribes to the deltas first, then queries
-the state, and applies every delta that follows its revision; a delta that skips revisions
-(a lost one) triggers a new state query (``resyncs`` counts them).
+* loads the model from its store (``store``: SQLite, WAL; recovery after a crash or restart
+  with nothing acknowledged lost) or, for a new store, from ``worldmodel_file`` (a scene
+  graph JSON document, :mod:`octodiff.common.scene_graph`);
+* listens to every robot's ``changes``: per message, :func:`associate` turns the clusters
+  into object observations, the :class:`Confirmer` keeps those that persist and agree, and
+  :meth:`WorldModel.accept` applies the merge rule; each accepted update is **written to the
+  store before it is announced** on ``worldmodel/delta``;
+* publishes operator :class:`Notification` s on ``worldmodel/notify`` (pallet out of its
+  area or missing, rack nudged or missing, obstacle in the aisle, person seen);
+* answers ``worldmodel/state`` with the whole state, or, with ``?since=N``, with the
+  :class:`WorldModelDelta` of what came after revision N (the state if that is too old).
+
+Duplicates are harmless: a robot's message whose stamp is not newer than the last one taken
+from that robot (kept in the store across restarts) is counted and skipped, and events that
+would not change the model are rejected by the merge rule.
+
+:class:`WorldModelReplica` is the robot side: subscribe to the deltas, query the state,
+apply every delta that continues its revision; on a gap, or every ``poll_period`` (a robot
+cut off sees no gap until the next delta), it asks ``since=<its revision>`` -- what it
+missed, not the whole model.
 """
 
 from __future__ import annotations
 
 import threading
+import time
+from collections import Counter
 from typing import Any
 
+import numpy as np
 import zenoh
 from pydantic import BaseModel, ConfigDict, Field
 
 from octodiff.common import keys as K
+from octodiff.common.association import AssociationParams, WorldIndex, associate
 from octodiff.common.change_messages import ChangeReports
 from octodiff.common.codec import DecodeError, decode
+from octodiff.common.confirmation import ConfirmationParams, Confirmer
 from octodiff.common.keys import WorldModelKeys
-from octodiff.common.worldmodel_messages import WorldModelDelta, WorldModelState
-from octodiff.common.worldmodel_min import MinimalWorldModel, load_objects
+from octodiff.common.scene_graph import SceneGraph
+from octodiff.common.worldmodel import Rejection, WorldModel
+from octodiff.common.worldmodel_messages import (
+    EventKind,
+    Notification,
+    ObjectEvent,
+    WorldModelDelta,
+    WorldModelState,
+    WorldModelUpdate,
+)
+from octodiff.common.worldmodel_store import WorldModelStore
 from octodiff.services.base import Service, ServiceSettings
 
 __all__ = ["WorldModelParams", "WorldModelReplica", "WorldModelService",
-           "WorldModelSettings"]
+           "WorldModelSettings", "notifications_for"]
 
 
 class WorldModelParams(BaseModel):
+    """Live thresholds of association and confirmation."""
+
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     min_confidence: float = Field(0.0, ge=0.0, le=1.0)
     margin: float = Field(0.05, ge=0.0)
-    overlap: float = Field(0.3, gt=0.0, le=1.0)
-    tolerance: float = Field(0.05, ge=0.0)
+    fit: float = Field(0.5, gt=0.0, le=1.0)
+    min_observations: int = Field(3, ge=1)
+    min_seconds: float = Field(1.0, ge=0.0)
+    expire_seconds: float = Field(10.0, gt=0.0)
+    person_motion: float = Field(0.5, gt=0.0)
+    still_radius: float = Field(0.25, gt=0.0)
+    agree_tolerance: float = Field(0.1, gt=0.0)
+    move_tolerance: float = Field(0.02, ge=0.0)
+    #: a pallet moved farther than this is out of its area (a notification)
+    pallet_area: float = Field(0.2, ge=0.0)
+
+    def association(self) -> AssociationParams:
+        return AssociationParams(margin=self.margin, fit=self.fit)
+
+    def confirmation(self) -> ConfirmationParams:
+        return ConfirmationParams(
+            min_observations=self.min_observations, min_seconds=self.min_seconds,
+            expire_seconds=self.expire_seconds, person_motion=self.person_motion,
+            still_radius=self.still_radius, agree_tolerance=self.agree_tolerance)
 
 
 class WorldModelSettings(ServiceSettings):
-    objects_file: str | None = None
+    #: initial model (scene graph JSON) for a new store
+    worldmodel_file: str | None = None
+    #: SQLite file of the durable model (``None``: memory only, nothing survives a restart)
+    store: str | None = None
     #: robots whose changes are taken (``*``: all)
     robots: str = "*"
+    #: updates kept in memory for ``since`` queries
+    history: int = Field(100_000, ge=1)
+
+
+def _in_footprint(graph: SceneGraph, node_id: str, xy: tuple[float, float]) -> bool:
+    """Is ``xy`` inside the node's world footprint polygon (even-odd rule)?"""
+    poly = graph.world_footprint(node_id)
+    if poly is None:
+        return False
+    x, y = xy
+    px, py = poly[:, 0], poly[:, 1]
+    qx, qy = np.roll(px, -1), np.roll(py, -1)
+    crosses = ((py > y) != (qy > y)) & (x < (qx - px) * (y - py) / np.where(
+        qy == py, 1e-12, qy - py) + px)
+    return bool(np.count_nonzero(crosses) % 2)
+
+
+def notifications_for(event: ObjectEvent, graph: SceneGraph, revision: int | None,
+                      pallet_area: float = 0.2) -> list[Notification]:
+    """What an operator should hear about ``event`` (applied at ``revision``)."""
+    out: list[Notification] = []
+
+    def say(kind: str, severity: str, text: str) -> None:
+        out.append(Notification.model_validate({
+            "stamp": event.last_seen, "severity": severity, "kind": kind, "text": text,
+            "object_id": event.object_id, "position": event.center,
+            "sources": event.sources, "revision": revision}))
+
+    name, k = event.name, event.kind
+    if k is EventKind.PERSON:
+        say("person_seen", "info", f"person near ({event.center[0]:.1f}, "
+            f"{event.center[1]:.1f}): not written into the World Model")
+    elif name == "pallet" and k is EventKind.MISSING:
+        say("pallet_missing", "warning", event.describe())
+    elif name == "pallet" and k is EventKind.MOVED and event.delta is not None \
+            and float(np.hypot(event.delta[0], event.delta[1])) > pallet_area:
+        say("pallet_out_of_area", "warning", event.describe() + " (outside its area)")
+    elif name == "rack" and k is EventKind.MOVED:
+        say("rack_nudged", "warning", event.describe())
+    elif name == "rack" and k is EventKind.MISSING:
+        say("rack_missing", "alert", event.describe())
+    elif k is EventKind.OBSTACLE:
+        aisles = [n.id for n in graph.of_name("aisle")
+                  if _in_footprint(graph, n.id, (event.center[0], event.center[1]))]
+        if aisles:
+            say("obstacle_in_aisle", "alert", event.describe() + f" in {aisles[0]}")
+    return out
 
 
 class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
@@ -57,31 +152,103 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         wk = self.keys
         assert isinstance(wk, WorldModelKeys)
         s, p = self.settings, self.params
-        objs = load_objects(s.objects_file) if s.objects_file else []
-        self.wm = MinimalWorldModel(objs, margin=p.margin, overlap=p.overlap,
-                                    tolerance=p.tolerance, fleet=s.fleet)
-        self.delta_key = wk.delta
+        self.store = WorldModelStore(s.store) if s.store else None
+        if self.store is not None and not self.store.empty():
+            self.wm = self.store.load(history=s.history, move_tolerance=p.move_tolerance)
+            self.last_stamp = self.store.robots()
+            self.log.info("recovered World Model at revision %d from %s", self.wm.revision,
+                          s.store)
+        else:
+            graph = SceneGraph.load(s.worldmodel_file)[0] if s.worldmodel_file else SceneGraph()
+            self.wm = WorldModel(graph, fleet=s.fleet, history=s.history,
+                                 move_tolerance=p.move_tolerance)
+            self.last_stamp = {}
+            if self.store is not None:
+                self.store.initialise(self.wm)
+        self.wm.fleet = s.fleet
+        self.confirmer = Confirmer(p.confirmation())
+        self._index: tuple[int, WorldIndex] | None = None
+        self.rejected: Counter[str] = Counter()
+        self.delta_key, self.notify_key = wk.delta, wk.notify
         self.declare_publisher(self.delta_key)
-        sel = f"{K.PREFIX}/{s.fleet}/{s.robots}/changes"
-        self.subscribe(sel, ChangeReports, self.on_changes)
+        self.declare_publisher(self.notify_key)
+        self.subscribe(f"{K.PREFIX}/{s.fleet}/{s.robots}/changes", ChangeReports,
+                       self.on_changes)
         self.queryable(wk.state, self.on_state)
+        self.set_metric("revision", self.wm.revision)
 
     def on_params(self, old: WorldModelParams, new: WorldModelParams) -> None:
-        self.wm.margin, self.wm.overlap, self.wm.tolerance = new.margin, new.overlap, \
-            new.tolerance
+        self.confirmer.params = new.confirmation()
+        self.wm.move_tolerance = new.move_tolerance
+
+    def index(self) -> WorldIndex:
+        if self._index is None or self._index[0] != self.wm.revision:
+            self._index = (self.wm.revision, WorldIndex.of(self.wm.graph))
+        return self._index[1]
 
     def on_changes(self, msg: ChangeReports, key: str) -> None:
         source = msg.source or K.parse_key(key).scope
-        ups = self.wm.apply_reports(msg.changes, source=source, stamp=msg.stamp,
-                                    min_confidence=self.params.min_confidence)
-        if ups:
-            self.publish(self.delta_key, self.wm.delta(ups, stamp=msg.stamp))
-            for u in ups:
-                self.log.info("rev %d: %s %s", u.revision, u.op, u.object.id)
+        if msg.stamp <= self.last_stamp.get(source, -np.inf):
+            self.rejected["duplicate_message"] += 1
+            self.set_metric("duplicate_messages", self.rejected["duplicate_message"])
+            return
+        p = self.params
+        reports = [r for r in msg.changes if r.confidence >= p.min_confidence]
+        res = associate(reports, self.index(), source=source, stamp=msg.stamp,
+                        params=p.association())
+        confirmed = self.confirmer.observe(source, msg.stamp, res.events)
+        self.log.debug("%s @%.3f: %d reports -> %s -> %d confirmed", source, msg.stamp,
+                       len(reports), [f"{e.kind.value}:{e.object_id}" for e in res.events],
+                       len(confirmed))
+        confirmed.sort(key=lambda e: (e.last_seen, e.sources, e.kind.value,
+                                      e.object_id or ""))
+        updates: list[WorldModelUpdate] = []
+        notes: list[Notification] = []
+        now = time.time()
+        for e in confirmed:
+            if e.kind is EventKind.PERSON:
+                notes += notifications_for(e, self.wm.graph, None, p.pallet_area)
+                self.rejected["person"] += 1
+                continue
+            u = self.wm.accept(e, stamp=now)
+            if isinstance(u, Rejection):
+                self.rejected[u.reason] += 1
+                self.log.debug("rejected %s %s: %s", e.kind.value, e.object_id, u.detail)
+                continue
+            if self.store is not None:
+                self.store.append(u)  # durable before anyone hears of it
+            updates.append(u)
+            notes += notifications_for(e, self.wm.graph, u.revision, p.pallet_area)
+            self.log.info("rev %d: %s", u.revision, e.describe())
+        self.last_stamp[source] = msg.stamp
+        if self.store is not None:
+            self.store.note_robot(source, msg.stamp)
+        if updates:
+            self.publish(self.delta_key, WorldModelDelta(
+                fleet=self.wm.fleet, from_revision=updates[0].revision - 1,
+                to_revision=updates[-1].revision, updates=tuple(updates), stamp=msg.stamp))
+        for n in notes:
+            self.publish(self.notify_key, n)
         self.set_metric("revision", self.wm.revision)
+        self.set_metric("confirmed", sum(1 for _ in confirmed))
+        for reason, n in self.rejected.items():
+            self.set_metric(f"rejected_{reason}", n)
 
-    def on_state(self, query: zenoh.Query) -> WorldModelState:
-        return self.wm.state()
+    def on_state(self, query: zenoh.Query) -> WorldModelState | WorldModelDelta:
+        since = query.parameters.get("since") if query.parameters is not None else None
+        if since is not None:
+            try:
+                rev = int(since)
+            except ValueError:
+                raise ValueError(f"since={since[:20]!r}: not a revision number") from None
+            d = self.wm.since(rev, stamp=time.time())
+            if d is not None:
+                return d
+        return self.wm.state(stamp=time.time())
+
+    def teardown(self) -> None:
+        if self.store is not None:
+            self.store.close()
 
 
 class WorldModelReplica:
@@ -89,43 +256,83 @@ class WorldModelReplica:
 
         rep = WorldModelReplica(session, "site1").start()
         rep.wait_revision(3)
-        rep.model.present()
+        rep.model.present("box")
     """
 
-    def __init__(self, session: zenoh.Session, fleet: str, *, timeout: float = 3.0) -> None:
+    def __init__(self, session: zenoh.Session, fleet: str, *, timeout: float = 3.0,
+                 poll_period: float = 5.0, model: WorldModel | None = None) -> None:
+        """``model``: a copy kept from before (a robot that was cut off, or restarted with
+        its copy on disk): it catches up by ``since`` instead of a full reload."""
         self.session = session
         self.keys = WorldModelKeys(fleet)
         self.timeout = timeout
-        self.model = MinimalWorldModel(fleet=fleet)
-        self.resyncs = 0
+        self.poll_period = poll_period
+        self.model = model if model is not None else WorldModel(fleet=fleet)
+        self.resyncs = 0  # gap repairs by since-query
+        self.full_syncs = 0
         self.deltas = 0
         self.errors = 0
         self._cond = threading.Condition()
         self._sub: Any = None
-        self._synced = False
+        self._synced = model is not None
+        self._stop = threading.Event()
+        self._poller: threading.Thread | None = None
+        self._sync_lock = threading.Lock()
 
     def start(self) -> WorldModelReplica:
         self._sub = self.session.declare_subscriber(self.keys.delta, self._on_delta)
         self.sync()
+        if self.poll_period > 0:
+            self._poller = threading.Thread(target=self._poll, daemon=True,
+                                            name="worldmodel-replica-poll")
+            self._poller.start()
         return self
 
-    def sync(self) -> bool:
-        """Query the full state; True if it came."""
-        for r in self.session.get(self.keys.state, timeout=self.timeout):
+    def _get(self, selector: str) -> WorldModelState | WorldModelDelta | None:
+        for r in self.session.get(selector, timeout=self.timeout):
             if r.ok is None:
                 continue
             try:
-                st = decode(r.ok.payload.to_bytes(), WorldModelState)
+                msg = decode(r.ok.payload.to_bytes())
             except DecodeError:
                 self.errors += 1
                 continue
+            if isinstance(msg, WorldModelState | WorldModelDelta):
+                return msg
+            self.errors += 1
+        return None
+
+    def sync(self) -> bool:
+        """Catch up: what was missed since this replica's revision, or the full state the
+        first time (and when the planner no longer has that history). True if it came."""
+        with self._sync_lock:
+            sel = (f"{self.keys.state}?since={self.model.revision}" if self._synced
+                   else self.keys.state)
+            msg = self._get(sel)
+            if msg is None:
+                return False
             with self._cond:
-                if st.revision >= self.model.revision or not self._synced:
-                    self.model.load_state(st)
+                if isinstance(msg, WorldModelState):
+                    if msg.revision >= self.model.revision or not self._synced:
+                        self.model.load_state(msg)
+                        self.full_syncs += 1
+                else:
+                    try:
+                        self.model.apply_delta(msg)
+                    except ValueError:
+                        self.errors += 1
+                        return False
                 self._synced = True
                 self._cond.notify_all()
             return True
-        return False
+
+    def _poll(self) -> None:
+        while not self._stop.wait(self.poll_period):
+            try:
+                self.sync()
+            except Exception:  # the session may be closing
+                if self._stop.is_set():
+                    return
 
     def _on_delta(self, sample: zenoh.Sample) -> None:
         try:
@@ -134,7 +341,11 @@ class WorldModelReplica:
             self.errors += 1
             return
         with self._cond:
-            ok = self.model.apply_delta(d)
+            try:
+                ok = self.model.apply_delta(d)
+            except ValueError:
+                ok = False
+                self.errors += 1
             self.deltas += 1
             self._cond.notify_all()
         if not ok:
@@ -151,6 +362,10 @@ class WorldModelReplica:
             return self._cond.wait_for(lambda: self.model.revision >= revision, timeout)
 
     def close(self) -> None:
+        self._stop.set()
+        if self._poller is not None:
+            self._poller.join(timeout=self.timeout + 1)
+            self._poller = None
         if self._sub is not None:
             self._sub.undeclare()
             self._sub = None

@@ -15,6 +15,15 @@ File layout
 So a recording can be replayed onto Zenoh byte for byte, opened in Foxglove (msgpack +
 JSON schema) and decoded with :func:`octodiff.common.codec.decode`.
 
+Reading untrusted files
+-----------------------
+:class:`RecordingReader` checks a file's record framing before the MCAP library parses it:
+every top-level record must fit in the file, a chunk may not decompress to more than
+``max_chunk_bytes`` (its zstd / lz4 frame must declare the size the chunk record says) and
+the summary's chunk indexes must point at those chunks. Reads past the end of the file are
+refused instead of being allocated. Anything malformed raises :class:`RecordingFormatError`
+(a ``ValueError``) naming the file and the byte offset or record at fault.
+
 Replay
 ------
 :func:`replay` calls ``publish(key, data, stamp_ns)`` in order, each message due at
@@ -30,13 +39,17 @@ import json
 import math
 import os
 import statistics
+import struct
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
-from typing import IO, Any, NamedTuple, TypeVar, overload
+from typing import IO, Any, NamedTuple, TypeVar, cast, overload
 
+import lz4.frame
+import zstandard
+from mcap.exceptions import McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
@@ -54,9 +67,11 @@ from octodiff.common.codec import (
 from octodiff.common.messages import ColorImage, DepthImage, TFMessage
 
 __all__ = [
+    "MAX_CHUNK_BYTES",
     "MESSAGE_ENCODING",
     "KeyStats",
     "RecordedMessage",
+    "RecordingFormatError",
     "RecordingReader",
     "RecordingWriter",
     "ReplayStats",
@@ -209,6 +224,163 @@ class RecordingWriter:
 # Reading
 # --------------------------------------------------------------------------------------------
 
+#: Largest decompressed chunk a reader accepts: the writer's chunks are 4 MB, or one message
+#: (at most ``DEFAULT_MAX_BYTES``) when that is larger.
+MAX_CHUNK_BYTES = 4 * DEFAULT_MAX_BYTES
+
+_MAGIC = b"\x89MCAP0\r\n"
+_OP_FOOTER, _OP_CHUNK = 0x02, 0x06
+_MAX_COMPRESSION_NAME = 64
+_LZ4_MAX_RATIO = 255  # an lz4 block can expand at most ~255-fold
+# What the MCAP library (and the decompressors under it) raise on malformed input.
+_MCAP_ERRORS = (McapError, struct.error, ValueError, KeyError, IndexError, EOFError, OSError,
+                RuntimeError, zstandard.ZstdError)
+
+
+class RecordingFormatError(ValueError):
+    """A file that is not a readable MCAP recording: truncated, corrupt, or claiming more
+    than it holds. The message names the file and what was wrong."""
+
+
+class _BoundedFile:
+    """The recording for the MCAP library, refusing reads past the end of the file: the
+    library sizes its buffers from the lengths records claim, so a corrupt length would
+    otherwise allocate that much (a 2 GB claim: 2 GB) before finding the file shorter."""
+
+    def __init__(self, f: IO[bytes], size: int, path: Path) -> None:
+        self._f = f
+        self._size = size
+        self._path = path
+        self._pos = f.tell()
+
+    def read(self, n: int | None = -1) -> bytes:
+        left = self._size - self._pos
+        if n is None or n < 0:
+            n = left
+        elif n > left:
+            raise RecordingFormatError(f"{self._path}: a record at byte {self._pos} claims "
+                                       f"{n} bytes, the file has {left} left (truncated or "
+                                       "corrupt)")
+        data = self._f.read(n)
+        self._pos += len(data)
+        return data
+
+    def seek(self, offset: int, whence: int = os.SEEK_SET) -> int:
+        self._pos = self._f.seek(offset, whence)
+        return self._pos
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seekable(self) -> bool:
+        return True
+
+    def readable(self) -> bool:
+        return True
+
+
+def _check_chunk(f: IO[bytes], path: Path, pos: int, end: int, max_chunk_bytes: int) -> None:
+    """The header of the chunk record whose body starts at ``pos``: what it decompresses to
+    must be at most ``max_chunk_bytes`` and agree with its compressed frame."""
+    head = f.read(32)
+    if len(head) < 32 or pos + 32 > end:
+        raise RecordingFormatError(f"{path}: chunk at byte {pos - 9} is too short")
+    uncompressed = struct.unpack_from("<Q", head, 16)[0]
+    name_len = struct.unpack_from("<I", head, 28)[0]
+    if uncompressed > max_chunk_bytes:
+        raise RecordingFormatError(f"{path}: chunk at byte {pos - 9} claims {uncompressed} "
+                                   f"bytes uncompressed (at most {max_chunk_bytes})")
+    if name_len > _MAX_COMPRESSION_NAME or pos + 32 + name_len + 8 > end:
+        raise RecordingFormatError(f"{path}: chunk at byte {pos - 9} has a corrupt "
+                                   "compression name")
+    rest = f.read(name_len + 8)
+    compression = rest[:name_len].decode("utf-8", "replace")
+    data_len = struct.unpack_from("<Q", rest, name_len)[0]
+    data_at = pos + 32 + name_len + 8
+    if data_at + data_len > end:
+        raise RecordingFormatError(f"{path}: chunk at byte {pos - 9} claims {data_len} bytes "
+                                   f"of data, its record holds {end - data_at}")
+    frame = f.read(min(data_len, 32))
+    try:
+        if compression == "zstd":
+            # zstandard allocates the frame's declared size whatever limit it is given
+            declared = zstandard.frame_content_size(frame)
+            if declared >= 0 and declared != uncompressed:
+                raise RecordingFormatError(
+                    f"{path}: chunk at byte {pos - 9}: its zstd frame declares {declared} "
+                    f"bytes, the chunk {uncompressed}")
+        elif compression == "lz4":
+            declared = int(lz4.frame.get_frame_info(frame)["content_size"])
+            if declared and declared != uncompressed:
+                raise RecordingFormatError(
+                    f"{path}: chunk at byte {pos - 9}: its lz4 frame declares {declared} "
+                    f"bytes, the chunk {uncompressed}")
+            if not declared and data_len * _LZ4_MAX_RATIO > max_chunk_bytes:
+                raise RecordingFormatError(
+                    f"{path}: chunk at byte {pos - 9}: an lz4 frame of {data_len} bytes "
+                    "without a content size could exceed the chunk limit")
+        elif compression != "":
+            raise RecordingFormatError(f"{path}: chunk at byte {pos - 9} has unknown "
+                                       f"compression {compression[:20]!r}")
+    except (zstandard.ZstdError, RuntimeError, ValueError, KeyError) as e:
+        if isinstance(e, RecordingFormatError):
+            raise
+        raise RecordingFormatError(f"{path}: chunk at byte {pos - 9}: corrupt "
+                                   f"{compression} frame ({e})") from None
+
+
+def _check_layout(f: IO[bytes], size: int, path: Path, max_chunk_bytes: int) -> set[int]:
+    """Walk the top-level records (headers only, seeking over bodies) and return where the
+    chunks start; ``RecordingFormatError`` if a record overruns the file, a chunk is too
+    large or inconsistent, or there is no footer followed by the closing magic."""
+    f.seek(0)
+    if f.read(8) != _MAGIC:
+        raise RecordingFormatError(f"{path}: not an MCAP file (bad magic)")
+    chunks: set[int] = set()
+    pos = 8
+    limit = size - len(_MAGIC)
+    while True:
+        if pos + 9 > limit:
+            raise RecordingFormatError(f"{path}: truncated: no footer record before byte "
+                                       f"{size} (an unfinished or cut recording)")
+        f.seek(pos)
+        opcode, length = struct.unpack("<BQ", f.read(9))
+        end = pos + 9 + length
+        if end > limit:
+            raise RecordingFormatError(f"{path}: record 0x{opcode:02x} at byte {pos} claims "
+                                       f"{length} bytes, the file has {limit - pos - 9} left")
+        if opcode == _OP_CHUNK:
+            _check_chunk(f, path, pos + 9, end, max_chunk_bytes)
+            chunks.add(pos)
+        elif opcode == _OP_FOOTER:
+            f.seek(end)
+            if end != limit or f.read(8) != _MAGIC:
+                raise RecordingFormatError(f"{path}: the footer at byte {pos} is not followed "
+                                           "by the closing magic")
+            return chunks
+        pos = end
+
+
+
+class _CorruptGuard:
+    """Turns what the MCAP library raises on a malformed file into RecordingFormatError."""
+
+    def __init__(self, path: Path, doing: str) -> None:
+        self.path = path
+        self.doing = doing
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(self, et: type[BaseException] | None, ev: BaseException | None,
+                 tb: TracebackType | None) -> None:
+        if ev is None or isinstance(ev, RecordingFormatError):
+            return
+        if isinstance(ev, _MCAP_ERRORS):
+            text = " ".join(str(ev).split())[:300]
+            raise RecordingFormatError(f"{self.path}: corrupt MCAP recording ({self.doing}): "
+                                       f"{type(ev).__name__}: {text}") from None
+
 
 @dataclass
 class KeyStats:
@@ -235,15 +407,41 @@ class RecordingReader:
     carry msgpack). Iterating yields ``(key, stamp_ns, data)`` in log-time order;
     :meth:`messages` gives :class:`RecordedMessage` with filtering by a Zenoh selector."""
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *,
+                 max_chunk_bytes: int = MAX_CHUNK_BYTES) -> None:
         self.path = Path(path)
         self._f: IO[bytes] = open(self.path, "rb")  # noqa: SIM115 - closed in close()
         try:
-            self._r = make_reader(self._f)
-            self._summary = self._r.get_summary()
-        except Exception:
+            self._open(max_chunk_bytes)
+        except BaseException:
             self._f.close()
             raise
+
+    def _open(self, max_chunk_bytes: int) -> None:
+        size = os.fstat(self._f.fileno()).st_size
+        with self._corrupt("opening"):
+            chunks = _check_layout(self._f, size, self.path, max_chunk_bytes)
+            self._f.seek(0)
+            bounded = cast(IO[bytes], _BoundedFile(self._f, size, self.path))
+            self._r = make_reader(bounded)
+            self._summary = self._r.get_summary()
+        s = self._summary
+        if s is not None:
+            offsets = [ci.chunk_start_offset for ci in s.chunk_indexes]
+            stray = [o for o in offsets if o not in chunks]
+            if stray:
+                raise RecordingFormatError(f"{self.path}: a chunk index points at byte "
+                                           f"{stray[0]}, where no chunk starts")
+            if len(set(offsets)) != len(offsets):
+                raise RecordingFormatError(f"{self.path}: several chunk indexes point at "
+                                           "the same chunk")
+        with self._corrupt("reading the summary"):
+            self._read_summary()
+
+    def _corrupt(self, doing: str) -> _CorruptGuard:
+        return _CorruptGuard(self.path, doing)
+
+    def _read_summary(self) -> None:
         self._keys: dict[str, str] = {}  # key -> schema name
         self._counts: dict[str, int] | None = None
         self._start_ns = self._end_ns = 0
@@ -345,10 +543,11 @@ class RecordingReader:
             topics = self.keys(selector)
             if not topics:
                 return
-        for sch, ch, m in self._iter(topics, start_ns, end_ns):
-            yield RecordedMessage(
-                ch.topic, m.publish_time, m.data, m.log_time, sch.name if sch else ""
-            )
+        with self._corrupt("reading messages"):
+            for sch, ch, m in self._iter(topics, start_ns, end_ns):
+                yield RecordedMessage(
+                    ch.topic, m.publish_time, m.data, m.log_time, sch.name if sch else ""
+                )
 
     def _iter(self, topics: list[str] | None, start_ns: int | None,
               end_ns: int | None) -> Iterator[Any]:

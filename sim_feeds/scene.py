@@ -810,6 +810,7 @@ def supermarket(seed: int = 0) -> Scene:
         meta={
             "loop": {"centre": [0.0, 0.0], "half_extents": list(half), "corner_radius": radius},
             "hall": [hall_len, hall_w],
+            "aisle_width": aisle,
         },
     )
 

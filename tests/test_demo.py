@@ -31,6 +31,10 @@ def test_demo(tmp_path: Path) -> None:
     out = json.loads(lines[0])
     assert out["worldmodel_revision"] >= 1
     truth = out["truth"]
+    # the planner's World Model: the taken box removed (by id), a new box where one was added
+    assert out["removed"] == sorted(truth["missing"]), out
+    assert len(out["added"]) == len(truth["exceeding"]), out
+    assert any("missing" in u for u in out["worldmodel_updates"]), out
     ex = [c for c in out["changes"] if c["kind"] == "exceeding"]
     mi = [c for c in out["changes"] if c["kind"] == "missing"]
     assert any(near(c["center"], b) for c in ex for b in truth["exceeding"].values()), out

@@ -3,8 +3,9 @@ router-mode Zenoh session listening on a free 127.0.0.1 port); `octodiff run wor
 for each of three robots, `octodiff run clusterer` are client processes of it. Robot A's
 comparison cycle (an :class:`InconsistentCellsMessage` of a box of exceeding cells) goes in
 on ``octodiff/F/a/cells``; A's clusterer turns it into ``changes``, the worldmodel process
-adds an object and publishes a delta, and the World Model replicas of robots B and C (their
-own client sessions) receive it. Every wait is bounded; every process is killed at the end."""
+confirms the unexplained box over a few cycles, adds it as an obstacle and publishes a
+delta, and the World Model replicas of robots B and C (their own client sessions) receive
+it. Every wait is bounded; every process is killed at the end."""
 
 from __future__ import annotations
 
@@ -106,7 +107,7 @@ def test_fleet_of_processes_through_a_router() -> None:
                 key = RobotKeys(fleet, r).alive("clusterer")
                 wait_for(partial(alive, hub, key), 20, f"clusterer {r} alive", procs)
             st0 = state(hub, fleet)
-            assert st0 is not None and st0.revision == 0 and st0.objects == ()
+            assert st0 is not None and st0.revision == 0 and st0.nodes == ()
 
             # robots B and C: World Model replicas on their own sessions
             for _ in ("b", "c"):
@@ -115,30 +116,39 @@ def test_fleet_of_processes_through_a_router() -> None:
                 replicas.append(WorldModelReplica(s, fleet).start())
             assert all(rep.revision == 0 for rep in replicas)
 
-            # robot A's comparator output: a box of exceeding cells
+            # robot A's comparator output, cycle after cycle: a box of exceeding cells
             ka = RobotKeys(fleet, "a")
-            msg = encode(box_cells(stamp=12.5, source="a"))
+            stamps = iter(12.5 + 0.5 * i for i in range(1000))
+            last = [0.0]
 
             def published_and_merged() -> WorldModelState | None:
-                hub.put(ka.cells, msg, encoding=ENC)  # idempotent: a repeat changes nothing
+                last[0] = next(stamps)
+                hub.put(ka.cells, encode(box_cells(stamp=last[0], source="a")), encoding=ENC)
+                time.sleep(0.05)
                 st = state(hub, fleet)
                 return st if st is not None and st.revision >= 1 else None
 
             st = wait_for(published_and_merged, 15, "worldmodel revision >= 1", procs)
-            assert st.revision == 1 and len(st.objects) == 1, st
-            obj = st.objects[0]
-            assert obj.state == "present" and obj.source == "a" and obj.stamp == 12.5
+            assert st.revision == 1 and len(st.nodes) == 1, st
+            obj = st.nodes[0]
+            assert obj.name == "obstacle" and obj.state == "present" and obj.source == "a"
+            # confirmed only after three cycles spanning a second of sensor time
+            assert 13.5 <= obj.stamp <= last[0]
             lo, hi = BOX_MIN, BOX_MIN + RES * np.array(BOX_CELLS)
-            assert np.allclose(obj.center, (lo + hi) / 2, atol=RES)
-            assert np.allclose(obj.size, hi - lo, atol=2 * RES)
+            assert np.allclose(obj.origin.xyz, (lo + hi) / 2, atol=RES)
+            assert obj.bounding_volume is not None
+            assert np.allclose(obj.bounding_volume.size(), hi - lo, atol=2 * RES)
 
             # (b) robots B and C got the delta (not a state re-query)
             for rep in replicas:
                 assert rep.wait_revision(1, timeout=5.0), rep.revision
-                assert rep.deltas >= 1 and rep.resyncs == 0
-                assert set(rep.model.objects) == {obj.id}
-                assert rep.model.objects[obj.id].center == obj.center
-            time.sleep(0.3)  # a repeat of A's cycle is no new revision
+                assert rep.deltas >= 1 and rep.resyncs == 0 and rep.full_syncs == 1
+                assert rep.model.graph.ids() == [obj.id]
+                assert rep.model.graph[obj.id].origin == obj.origin
+            # more cycles of the same thing, and a repeated message: no new revision
+            for t in (last[0], last[0] + 0.5, last[0] + 1.0):
+                hub.put(ka.cells, encode(box_cells(stamp=t, source="a")), encoding=ENC)
+            time.sleep(0.5)
             st2 = state(hub, fleet)
             assert st2 is not None and st2.revision == 1
         finally:

@@ -49,9 +49,9 @@ def test_robot_keys() -> None:
     assert r.alive("ingest") == "octodiff/lab/ur5/alive/ingest"
     assert r.all == "octodiff/lab/ur5/**"
     w = K.WorldModelKeys("lab")
-    assert (w.state, w.delta, w.updates, w.notify) == (
+    assert (w.state, w.delta, w.notify) == (
         "octodiff/lab/worldmodel/state", "octodiff/lab/worldmodel/delta",
-        "octodiff/lab/worldmodel/updates", "octodiff/lab/worldmodel/notify")
+        "octodiff/lab/worldmodel/notify")
     assert w.alive("planner") == "octodiff/lab/worldmodel/alive/planner"
 
 
@@ -196,7 +196,7 @@ def test_topic_messages_are_registered_or_planned() -> None:
                       "changes": "octodiff.ChangeReports",
                       "worldmodel/state": "octodiff.WorldModelState",
                       "worldmodel/delta": "octodiff.WorldModelDelta",
-                      "worldmodel/updates": "octodiff.WorldModelUpdate"}
+                      "worldmodel/notify": "octodiff.Notification"}
 
 
 def test_docs_in_sync() -> None:

@@ -1,0 +1,249 @@
+"""`octodiff regions list|add|remove FILE`: edit a regions file (mode 2), and with
+``--robot`` also a running comparator's regions, without restarting it.
+
+    octodiff regions list regions.yaml [--format table|json]
+    octodiff regions add regions.yaml --id slot-4 --state free --box 0,0,0,0.4,0.3,0.3
+    octodiff regions remove regions.yaml --id slot-4 --robot r1 --fleet lab
+
+The file is the source of truth: every command validates the whole edited model first (a bad
+box, a repeated or unknown id: exit 2, the file untouched), then writes it whole (a temporary
+file renamed over it). With ``--robot`` the new model then goes to that robot's comparator
+as its live ``regions`` parameter and the command waits for the comparator to confirm (no
+answer or refused: exit 1; the file keeps the edit). Each edit prints one JSON line.
+
+A new way of making regions (``from-worldmodel``) is one more command: build a
+:class:`RegionModel`, then ``_commit(model, file, live)``.
+"""
+
+from __future__ import annotations
+
+import getpass
+import json
+import socket
+import sys
+import time
+import uuid
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING, Annotated, Any
+
+import typer
+
+if TYPE_CHECKING:
+    from octodiff.common.regions import RegionModel
+
+app = typer.Typer(help="Edit regions files (mode 2) and a running comparator's regions.",
+                  no_args_is_help=True)
+
+_File = Annotated[Path, typer.Argument(help="regions file (.yaml, .yml or .json)")]
+_Fleet = Annotated[str | None, typer.Option("--fleet", help="fleet (env OCTODIFF_FLEET)")]
+_Robot = Annotated[str | None, typer.Option("--robot", help="also update this robot's "
+                                            "running comparator")]
+_Comparator = Annotated[str, typer.Option("--comparator", help="the comparator's instance "
+                                          "name")]
+_ZConfig = Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh json5 config")]
+_Mode = Annotated[str | None, typer.Option("--mode", help="Zenoh mode: peer, client, router")]
+_Connect = Annotated[list[str] | None, typer.Option("--connect", help="Zenoh endpoint "
+                                                    "(repeatable), e.g. tcp/127.0.0.1:7447")]
+_Multicast = Annotated[bool | None, typer.Option("--multicast/--no-multicast",
+                                                 help="multicast scouting on/off")]
+_Timeout = Annotated[float, typer.Option("--timeout", help="seconds to wait for the "
+                                         "comparator's confirmation")]
+
+
+def _fail(msg: str, code: int = 2) -> typer.Exit:
+    typer.echo("error: " + " ".join(str(msg).split()), err=True)
+    return typer.Exit(code)
+
+
+@dataclass(frozen=True)
+class Live:
+    """Where a running comparator is (``robot`` None: the file only)."""
+
+    robot: str | None
+    fleet: str | None = None
+    comparator: str = "comparator"
+    zenoh_config: Path | None = None
+    mode: str | None = None
+    connect: tuple[str, ...] = ()
+    multicast: bool | None = None
+    timeout: float = 5.0
+
+
+def _load(path: Path, *, missing_ok: bool) -> RegionModel:
+    from octodiff.common.regions import (
+        REGION_SUFFIXES,
+        RegionModel,
+        RegionsFileError,
+        load_regions,
+    )
+
+    if path.suffix.lower() not in REGION_SUFFIXES:
+        raise _fail(f"{path}: a regions file ends in {', '.join(REGION_SUFFIXES)}")
+    if missing_ok and not path.exists():
+        return RegionModel(regions=[])
+    try:
+        return load_regions(path)
+    except RegionsFileError as e:
+        raise _fail(str(e)) from None
+
+
+def _push(model: RegionModel, live: Live) -> dict[str, Any]:
+    """Put ``model`` as the comparator's ``regions`` parameter; its confirmation."""
+    import zenoh
+
+    from octodiff.cli.service_cmd import _open, _param_states
+    from octodiff.common import keys as K
+    from octodiff.common.codec import ZENOH_ENCODING, encode
+    from octodiff.services.base import ParamUpdate
+    from octodiff.services.session import close
+
+    assert live.robot is not None
+    session, fleet = _open(live.fleet, live.zenoh_config, live.mode, list(live.connect), None,
+                           live.multicast, 0.5)
+    try:
+        try:
+            key = K.key(fleet, live.robot, "params", live.comparator)
+        except K.KeyNameError as e:
+            raise _fail(str(e)) from None
+        rid = uuid.uuid4().hex
+        try:
+            who = f"{getpass.getuser()}@{socket.gethostname()}"
+        except Exception:
+            who = socket.gethostname()
+        upd = ParamUpdate(values={"regions": model.model_dump(mode="json")}, request_id=rid,
+                          source=f"octodiff regions ({who})")
+        session.put(key, encode(upd), encoding=zenoh.Encoding(ZENOH_ENCODING))
+        deadline = time.monotonic() + live.timeout
+        done = []
+        while time.monotonic() < deadline:
+            states = _param_states(session, key, max(0.1, deadline - time.monotonic()))
+            done = [s for s in states if s.last_request_id == rid]
+            if done:
+                break
+            time.sleep(0.1)
+    finally:
+        close(session)
+    if not done:
+        raise _fail(f"no confirmation from {live.comparator} of robot {live.robot} on {key} "
+                    f"within {live.timeout} s (the file is updated)", 1)
+    st = done[0]
+    if not st.last_ok:
+        raise _fail(f"{live.comparator} of robot {live.robot} refused the regions: "
+                    f"{st.last_error} (the file is updated)", 1)
+    return {"robot": live.robot, "service": st.service, "revision": st.revision}
+
+
+def _commit(model: RegionModel, path: Path, live: Live, **what: Any) -> None:
+    """Write ``model`` to ``path``, push it to the live comparator if asked, print one JSON
+    line (``what`` + the file, the region count, the live confirmation)."""
+    from octodiff.common.regions import RegionsFileError
+
+    try:
+        model.save(path)
+    except RegionsFileError as e:
+        raise _fail(str(e)) from None
+    except OSError as e:
+        raise _fail(f"{path}: cannot write: {e.strerror or e}") from None
+    out = {**what, "file": str(path), "regions": len(model.regions), "live": None}
+    if live.robot is not None:
+        out["live"] = _push(model, live)
+    typer.echo(json.dumps(out))
+
+
+def _live(robot: str | None, fleet: str | None, comparator: str, zenoh_config: Path | None,
+          mode: str | None, connect: list[str] | None, multicast: bool | None,
+          timeout: float) -> Live:
+    if robot is None and (fleet is not None or connect):
+        raise _fail("--fleet / --connect need --robot (the robot whose comparator to update)")
+    return Live(robot, fleet, comparator, zenoh_config, mode, tuple(connect or ()), multicast,
+                timeout)
+
+
+@app.command("list")
+def list_regions(
+    file: _File,
+    format: Annotated[str, typer.Option("--format", help="table or json")] = "table",
+) -> None:
+    """Print the regions of a file."""
+    if format not in ("table", "json"):
+        raise _fail(f"--format {format!r}: expected table or json")
+    model = _load(file, missing_ok=False)
+    if format == "json":
+        typer.echo(json.dumps(model.model_dump(mode="json", exclude_none=True)))
+        return
+    from rich.console import Console
+    from rich.table import Table
+
+    sr = model.search_region
+    t = Table()
+    for col in ("id", "expect", "center", "size", "yaw"):
+        t.add_column(col, justify="left" if col in ("id", "expect") else "right")
+    for r in model.regions:
+        t.add_row(str(r.id), r.expect.value, ", ".join(f"{v:.3f}" for v in r.center),
+                  ", ".join(f"{v:.3f}" for v in r.size), f"{r.yaw:.3f}")
+    console = Console(width=None if sys.stdout.isatty() else 120)
+    console.print(f"{file}: {len(model.regions)} region(s)" + (
+        f", search region {sr.as_list()}" if sr is not None else ""), soft_wrap=True,
+        highlight=False)
+    console.print(t)
+
+
+@app.command("add")
+def add(
+    file: _File,
+    region_id: Annotated[str, typer.Option("--id", help="new region id")],
+    state: Annotated[str, typer.Option("--state", help="free or occupied: what the box "
+                                       "should be")],
+    box: Annotated[str, typer.Option("--box", help="x0,y0,z0,x1,y1,z1 in metres")],
+    yaw: Annotated[float, typer.Option("--yaw", help="rotation about +z, radians")] = 0.0,
+    robot: _Robot = None,
+    fleet: _Fleet = None,
+    comparator: _Comparator = "comparator",
+    zenoh_config: _ZConfig = None,
+    mode: _Mode = None,
+    connect: _Connect = None,
+    multicast: _Multicast = None,
+    timeout: _Timeout = 5.0,
+) -> None:
+    """Add a region (the file is created if it does not exist)."""
+    from octodiff.common.regions import find_region_id, region_from_box
+
+    live = _live(robot, fleet, comparator, zenoh_config, mode, connect, multicast, timeout)
+    if state not in ("free", "occupied"):
+        raise _fail(f"--state {state!r}: expected free or occupied")
+    try:
+        region = region_from_box(region_id, box, state, yaw)
+    except ValueError as e:
+        raise _fail(f"--box {box!r}: {e}") from None
+    model = _load(file, missing_ok=True)
+    if find_region_id(model, region_id) is not None:
+        raise _fail(f"{file}: region id {region_id!r} already exists")
+    model.add(region)
+    _commit(model, file, live, added=region_id)
+
+
+@app.command("remove")
+def remove(
+    file: _File,
+    region_id: Annotated[str, typer.Option("--id", help="id of the region to remove")],
+    robot: _Robot = None,
+    fleet: _Fleet = None,
+    comparator: _Comparator = "comparator",
+    zenoh_config: _ZConfig = None,
+    mode: _Mode = None,
+    connect: _Connect = None,
+    multicast: _Multicast = None,
+    timeout: _Timeout = 5.0,
+) -> None:
+    """Remove a region by id."""
+    from octodiff.common.regions import find_region_id
+
+    live = _live(robot, fleet, comparator, zenoh_config, mode, connect, multicast, timeout)
+    model = _load(file, missing_ok=False)
+    rid = find_region_id(model, region_id)
+    if rid is None:
+        known = ", ".join(str(i) for i in model.ids()) or "none"
+        raise _fail(f"{file}: no region with id {region_id!r} (known: {known})")
+    model.remove(rid)
+    _commit(model, file, live, removed=region_id)

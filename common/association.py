@@ -1,0 +1,317 @@
+"""From voxel clusters to object answers: associate one comparison cycle's change reports with
+World Model objects by geometry.
+
+Vocabulary: *solid* objects are things that can go missing or move as a whole (``box``,
+``pallet``, ``obstacle``); *structure* is what a rack is made of (``upright``, ``shelf``,
+``slope``, ``back_panel``, ``stop``; its events go to the ``rack``); ``aisle`` nodes mark
+floor that must stay free. A report's *fit* with an object is the share of the report's box
+inside the object's box grown by ``margin``.
+
+Rules, in order, for one cycle of one robot (:func:`associate`):
+
+1. **Another robot**: an exceeding report fitting a robot's known box at that time is that
+   robot (``ROBOT``: not a change).
+2. **Back**: an exceeding report fitting a *removed* solid, covering a good part of it
+   (``back_coverage``), is that object ``RETURNED``.
+3. **Content**: a report fitting a box whose footprint it stays inside (``content_margin``
+   from the box's sides) is the box's content: missing -> ``EMPTIED``, exceeding into an
+   empty box -> ``FILLED``.
+4. **Moved**: a missing report fitting solid O, and an exceeding report of similar volume
+   (ratio within ``volume_ratio``) within ``move_radius`` of it that no other object explains,
+   make one ``MOVED`` with ``delta`` = exceeding centre - missing centre (z kept 0 for floor
+   and shelf objects: they slide on their support). Several objects of one rack moving by
+   the same small delta, or structure evidence on both sides, are the **rack nudged**.
+5. **Missing**: a missing report fitting solid O with no partner is O ``MISSING``.
+6. **New**: an exceeding report no object explains is, inside a rack's box, an ``EXTRA``
+   box in that rack; elsewhere an ``OBSTACLE`` candidate (the confirmer turns a candidate
+   that moves into a ``PERSON``).
+
+Missing reports that fit nothing, and exceeding reports inside a present solid without a
+missing partner, are explained already (counted, not reported).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field
+
+from octodiff.common.change_report import ChangeKind, ChangeReport
+from octodiff.common.scene_graph import SceneGraph
+from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
+
+__all__ = ["AssociationParams", "CycleResult", "WorldIndex", "associate",
+           "SOLID_NAMES", "STRUCTURE_NAMES"]
+
+FloatArray = npt.NDArray[np.float64]
+SOLID_NAMES = ("box", "pallet", "obstacle")
+STRUCTURE_NAMES = ("upright", "shelf", "slope", "back_panel", "stop")
+#: objects that slide on their support: a move keeps dz = 0
+SLIDING_NAMES = ("box", "pallet", "obstacle", "rack")
+
+
+class AssociationParams(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    margin: float = Field(0.05, ge=0.0, description="growth of object boxes when fitting, m")
+    fit: float = Field(0.5, gt=0.0, le=1.0, description="share of a report inside an object")
+    content_margin: float = Field(0.03, ge=0.0, description="how far content stays inside "
+                                  "a box's sides, m")
+    back_coverage: float = Field(0.25, ge=0.0, le=1.0)
+    move_radius: dict[str, float] = Field(
+        default_factory=lambda: {"box": 0.45, "pallet": 1.2, "obstacle": 1.0, "rack": 0.15})
+    volume_ratio: float = Field(4.0, ge=1.0)
+    rack_nudge_max: float = Field(0.12, gt=0.0, description="largest move read as a nudge")
+    rack_nudge_spread: float = Field(0.03, gt=0.0, description="deltas agreeing within, m")
+
+
+@dataclass
+class CycleResult:
+    """Observations of one cycle and what was explained away."""
+
+    events: list[ObjectEvent] = field(default_factory=list)
+    explained: int = 0
+    unexplained_missing: int = 0
+
+
+@dataclass
+class WorldIndex:
+    """World boxes of the graph's objects, rebuilt when the model's revision changes."""
+
+    ids: list[str]
+    names: list[str]
+    present: npt.NDArray[np.bool_]
+    lo: FloatArray
+    hi: FloatArray
+    rack: list[str | None]  # the rack each object belongs to
+    fill: FloatArray  # box fill (1 when not a box / unknown)
+
+    @classmethod
+    def of(cls, graph: SceneGraph) -> WorldIndex:
+        names_of_interest = (*SOLID_NAMES, *STRUCTURE_NAMES, "rack", "aisle")
+        sel = [n.id for n in graph if n.name in names_of_interest]
+        ids, lo, hi = graph.world_boxes(sel)
+        names = [graph[i].name for i in ids]
+        present = np.array([graph[i].state == "present" for i in ids], bool)
+        racks: list[str | None] = []
+        fill = np.ones(len(ids))
+        for k, i in enumerate(ids):
+            chain = [i, *graph.ancestors(i)]
+            racks.append(next((a for a in chain if graph[a].name == "rack"), None))
+            f = graph[i].properties.get("fill")
+            if isinstance(f, int | float) and not isinstance(f, bool):
+                fill[k] = float(f)
+        return cls(ids, names, present, lo, hi, racks, fill)
+
+    def select(self, names: Sequence[str], present: bool | None = True) -> npt.NDArray[np.intp]:
+        m = np.isin(np.asarray(self.names, dtype=object), list(names))
+        if present is not None:
+            m &= self.present == present
+        return np.flatnonzero(m)
+
+
+def _fit(lo: FloatArray, hi: FloatArray, olo: FloatArray, ohi: FloatArray) -> FloatArray:
+    """Share of box [lo, hi] inside each box [olo, ohi] (vectorised over the objects)."""
+    inter = np.clip(np.minimum(hi, ohi) - np.maximum(lo, olo), 0.0, None).prod(axis=-1)
+    return np.asarray(inter / max(float(np.prod(np.maximum(hi - lo, 1e-9))), 1e-12), np.float64)
+
+
+def _coverage(lo: FloatArray, hi: FloatArray, olo: FloatArray, ohi: FloatArray) -> FloatArray:
+    """Share of each object's box inside box [lo, hi]."""
+    inter = np.clip(np.minimum(hi, ohi) - np.maximum(lo, olo), 0.0, None).prod(axis=-1)
+    return np.asarray(inter / np.maximum(np.prod(np.maximum(ohi - olo, 1e-9), axis=-1), 1e-12),
+                      np.float64)
+
+
+@dataclass
+class _Report:
+    r: ChangeReport
+    lo: FloatArray
+    hi: FloatArray
+    c: FloatArray
+    used: bool = False
+
+
+def _event(kind: EventKind, rep: _Report | None, *, source: str, stamp: float,
+           object_id: str | None = None, name: str = "object", parent: str | None = None,
+           delta: FloatArray | None = None, center: FloatArray | None = None,
+           size: FloatArray | None = None, volume: float | None = None) -> ObjectEvent:
+    c = center if center is not None else (rep.c if rep is not None else np.zeros(3))
+    s = size if size is not None else (rep.hi - rep.lo if rep is not None else np.zeros(3))
+    return ObjectEvent(
+        kind=kind, object_id=object_id, name=name, parent=parent,
+        center=(float(c[0]), float(c[1]), float(c[2])),
+        size=(float(s[0]), float(s[1]), float(s[2])),
+        delta=None if delta is None else (float(delta[0]), float(delta[1]), float(delta[2])),
+        volume=float(volume if volume is not None else (rep.r.volume if rep else 0.0)),
+        confidence=float(rep.r.confidence) if rep is not None else 1.0,
+        sources=(source,) if source else (), observations=1, first_seen=stamp,
+        last_seen=stamp)
+
+
+def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str,
+              stamp: float, robots: Mapping[str, tuple[FloatArray, FloatArray]] | None = None,
+              params: AssociationParams | None = None) -> CycleResult:
+    """Object-level observations of one robot's comparison cycle (see the module rules)."""
+    p = params or AssociationParams()
+    out = CycleResult()
+    reps = [_Report(r, np.asarray(r.bbox_min, float), np.asarray(r.bbox_max, float),
+                    np.asarray(r.center, float)) for r in reports]
+    missing = [x for x in reps if x.r.kind is ChangeKind.MISSING]
+    exceeding = [x for x in reps if x.r.kind is ChangeKind.EXCEEDING]
+    solids = index.select(SOLID_NAMES)
+    removed = index.select(SOLID_NAMES, present=False)
+    structure = index.select(STRUCTURE_NAMES)
+    racks = index.select(("rack",))
+    g = p.margin
+
+    def best(x: _Report, cand: npt.NDArray[np.intp]) -> int | None:
+        if cand.size == 0:
+            return None
+        f = _fit(x.lo, x.hi, index.lo[cand] - g, index.hi[cand] + g)
+        ok = f >= p.fit
+        if not ok.any():
+            return None
+        vol = np.prod(index.hi[cand] - index.lo[cand], axis=1)
+        # the best fit; among near-equal fits the smallest object (a box, not its pallet)
+        score = np.where(ok, f - 1e-3 * vol / max(float(vol.max()), 1e-9), -1.0)
+        return int(cand[int(np.argmax(score))])
+
+    def inside_sides(x: _Report, k: int) -> bool:
+        m = p.content_margin
+        return bool(np.all(x.lo[:2] >= index.lo[k, :2] + m)
+                    and np.all(x.hi[:2] <= index.hi[k, :2] - m))
+
+    # 1. other robots
+    for x in exceeding:
+        for name, (rlo, rhi) in (robots or {}).items():
+            if float(_fit(x.lo, x.hi, np.asarray(rlo) - g, np.asarray(rhi) + g)) >= p.fit:
+                out.events.append(_event(EventKind.ROBOT, x, source=source, stamp=stamp,
+                                         object_id=name, name="robot"))
+                x.used = True
+                break
+    # 2. back at their place
+    for x in exceeding:
+        if x.used:
+            continue
+        k = best(x, removed)
+        if k is not None and float(_coverage(x.lo, x.hi, index.lo[k:k + 1],
+                                             index.hi[k:k + 1])[0]) >= p.back_coverage:
+            out.events.append(_event(EventKind.RETURNED, x, source=source, stamp=stamp,
+                                     object_id=index.ids[k], name=index.names[k]))
+            x.used = True
+    # 3. content of boxes; remember which solid each remaining missing report fits
+    miss_obj: list[tuple[_Report, int]] = []
+    for x in missing:
+        k = best(x, solids)
+        if k is None:
+            continue
+        if index.names[k] == "box" and index.fill[k] > 0 and inside_sides(x, k):
+            out.events.append(_event(EventKind.EMPTIED, x, source=source, stamp=stamp,
+                                     object_id=index.ids[k], name="box"))
+            x.used = True
+        else:
+            miss_obj.append((x, k))
+    exc_in: dict[int, int] = {}  # exceeding report -> present solid it lies in
+    for j, x in enumerate(exceeding):
+        if x.used:
+            continue
+        k = best(x, solids)
+        if k is None:
+            continue
+        if index.names[k] == "box" and index.fill[k] <= 0 and inside_sides(x, k):
+            out.events.append(_event(EventKind.FILLED, x, source=source, stamp=stamp,
+                                     object_id=index.ids[k], name="box"))
+            x.used = True
+        else:
+            exc_in[j] = k
+    # 4. moves: pair each missing object with the nearest similar exceeding report
+    moves: list[tuple[int, _Report, _Report, FloatArray]] = []
+    for x, k in sorted(miss_obj, key=lambda t: -t[0].r.volume):
+        name = index.names[k]
+        radius = p.move_radius.get(name, 0.3)
+        best_j, best_d = -1, np.inf
+        for j, y in enumerate(exceeding):
+            if y.used or (j in exc_in and exc_in[j] != k):
+                continue
+            ratio = max(y.r.volume, 1e-12) / max(x.r.volume, 1e-12)
+            dist = float(np.linalg.norm(y.c - x.c))  # 3D: a box on another shelf is no shift
+            if dist <= radius and 1 / p.volume_ratio <= ratio <= p.volume_ratio \
+                    and dist < best_d:
+                best_j, best_d = j, dist
+        if best_j >= 0:
+            y = exceeding[best_j]
+            delta = y.c - x.c
+            if name in SLIDING_NAMES:
+                delta = np.array([delta[0], delta[1], 0.0])
+            x.used = y.used = True
+            moves.append((k, x, y, delta))
+    # rack nudged: several objects of one rack by the same small delta, or structure evidence
+    by_rack: dict[str, list[FloatArray]] = {}
+    for k, _x, _y, d in moves:
+        rk = index.rack[k]
+        if rk is not None and float(np.linalg.norm(d)) <= p.rack_nudge_max:
+            by_rack.setdefault(rk, []).append(d)
+    struct_m = [(x, best(x, structure)) for x in missing if not x.used]
+    struct_e = [(x, best(x, structure)) for x in exceeding if not x.used]
+    for x, ks in struct_m:
+        if ks is None or index.rack[ks] is None:
+            continue
+        rk = index.rack[ks]
+        partners = [y for y, ke in struct_e if ke is not None and index.rack[ke] == rk
+                    and not y.used
+                    and float(np.linalg.norm((y.c - x.c)[:2])) <= p.move_radius.get("rack", 0.15)]
+        if partners:
+            y = min(partners, key=lambda y: float(np.linalg.norm(y.c - x.c)))
+            x.used = y.used = True
+            d = y.c - x.c
+            by_rack.setdefault(str(rk), []).append(np.array([d[0], d[1], 0.0]))
+    nudged: set[str] = set()
+    rack_ids = {index.ids[k]: k for k in racks}
+    for rk, ds in by_rack.items():
+        arr = np.asarray(ds)
+        if len(ds) >= 2 and float(np.max(np.linalg.norm(arr - np.median(arr, axis=0), axis=1))
+                                  ) <= p.rack_nudge_spread:
+            nudged.add(rk)
+            k = rack_ids.get(rk)
+            c = (index.lo[k] + index.hi[k]) / 2 if k is not None else np.zeros(3)
+            s = index.hi[k] - index.lo[k] if k is not None else np.zeros(3)
+            out.events.append(_event(EventKind.MOVED, None, source=source, stamp=stamp,
+                                     object_id=rk, name="rack", delta=np.median(arr, axis=0),
+                                     center=c, size=s, volume=0.0))
+    for k, x, y, d in moves:
+        if index.rack[k] in nudged and float(np.linalg.norm(d)) <= p.rack_nudge_max:
+            continue  # carried by the rack
+        out.events.append(_event(EventKind.MOVED, y, source=source, stamp=stamp,
+                                 object_id=index.ids[k], name=index.names[k], delta=d,
+                                 volume=x.r.volume + y.r.volume))
+    # 5. missing
+    for x, k in miss_obj:
+        if not x.used:
+            out.events.append(_event(EventKind.MISSING, x, source=source, stamp=stamp,
+                                     object_id=index.ids[k], name=index.names[k]))
+            x.used = True
+    out.unexplained_missing = sum(1 for x in missing if not x.used)
+    # 6. new things
+    for j, x in enumerate(exceeding):
+        if x.used:
+            continue
+        if j in exc_in:
+            out.explained += 1
+            continue
+        ks = best(x, structure)
+        if ks is not None:
+            out.explained += 1  # a rack part's own surface
+            continue
+        inside = [k for k in racks if bool(np.all(x.c >= index.lo[k]) and
+                                           np.all(x.c <= index.hi[k]))]
+        if inside:
+            out.events.append(_event(EventKind.EXTRA, x, source=source, stamp=stamp,
+                                     name="box", parent=index.ids[inside[0]]))
+        else:
+            out.events.append(_event(EventKind.OBSTACLE, x, source=source, stamp=stamp,
+                                     name="obstacle"))
+    return out

@@ -1,0 +1,214 @@
+"""Confirmation: an observed change becomes a World Model update only when it persists and
+the robots that see it agree.
+
+:class:`Confirmer` keeps a *track* per candidate change: per object for changes of known
+objects (``(kind, object_id)``), and by position for new things (an exceeding cluster no
+object explains is followed from cycle to cycle within ``gate``). Every robot's comparison
+cycle lists all its current clusters, so a track a robot supported in its previous cycle
+and not in this one is *withdrawn* by that robot.
+
+A track is confirmed (emitted once, as one merged :class:`ObjectEvent`) when
+
+* it was observed in at least ``min_observations`` cycles over at least ``min_seconds`` of
+  sensor time, without a moment when no robot reported it (a flicker starts over),
+* the robots currently reporting it outnumber the robots that reported it and stopped, and
+  no other live track about the same object has as much support (two robots telling
+  different stories wait for more evidence),
+* the robots' estimates agree: move deltas within ``agree_tolerance`` of their median (the
+  merged event carries the median).
+
+A new-thing track whose position wanders more than ``person_motion`` is a **person** (or
+anything else that moves): it is emitted once as a ``PERSON`` event, for a notification,
+and never becomes an obstacle; a new thing is confirmed only while it stays within
+``still_radius`` of where it was first seen. Tracks without support for ``expire_seconds``
+are forgotten: a transient that never met the rules leaves no trace in the model.
+
+Time is sensor time (the reports' stamps), so a replay confirms exactly as the live run did.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field
+
+from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
+
+__all__ = ["ConfirmationParams", "Confirmer", "Track"]
+
+_SPATIAL = (EventKind.EXTRA, EventKind.OBSTACLE)
+
+
+class ConfirmationParams(BaseModel):
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    min_observations: int = Field(3, ge=1, description="cycles a change must be seen in")
+    min_seconds: float = Field(1.0, ge=0.0, description="sensor time it must persist, s")
+    expire_seconds: float = Field(10.0, gt=0.0, description="forget unsupported tracks after")
+    gate: float = Field(0.5, gt=0.0, description="new-thing tracks follow clusters within, m")
+    person_motion: float = Field(0.5, gt=0.0, description="a new thing moving this far is a "
+                                 "person, m")
+    still_radius: float = Field(0.25, gt=0.0, description="a new thing is confirmed only if "
+                                "it stayed within this of where it was first seen, m")
+    agree_tolerance: float = Field(0.1, gt=0.0, description="robots' deltas agree within, m")
+
+
+@dataclass
+class Track:
+    key: tuple[str, str]
+    kind: EventKind
+    object_id: str | None
+    name: str
+    parent: str | None
+    first_seen: float
+    last_seen: float
+    observations: int = 0
+    supporters: set[str] = field(default_factory=set)  # robots reporting it now
+    withdrawn: set[str] = field(default_factory=set)  # robots that reported it and stopped
+    seen_by: set[str] = field(default_factory=set)
+    first_centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    wander: float = 0.0  # largest distance of the centre from where it was first seen
+    size: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    volume: float = 0.0
+    confidence: float = 0.0
+    deltas: dict[str, np.ndarray] = field(default_factory=dict)  # latest per robot
+    emitted: bool = False
+    person: bool = False
+
+    def support(self) -> int:
+        return len(self.supporters)
+
+
+class Confirmer:
+    """Tracks candidate changes over cycles and robots (see the module docstring)."""
+
+    def __init__(self, params: ConfirmationParams | None = None) -> None:
+        self.params = params or ConfirmationParams()
+        self.tracks: dict[tuple[str, str], Track] = {}
+        self._by_robot: dict[str, set[tuple[str, str]]] = {}
+        self._next = 0
+        self.expired_unconfirmed = 0
+
+    def _spatial_track(self, e: ObjectEvent) -> tuple[str, str]:
+        c = np.asarray(e.center)
+        best, best_d = None, self.params.gate
+        for k, t in self.tracks.items():
+            if t.kind not in (*_SPATIAL, EventKind.PERSON) or t.parent != e.parent:
+                continue
+            d = float(np.linalg.norm((t.centre - c)[:2]))
+            if d <= best_d:
+                best, best_d = k, d
+        if best is not None:
+            return best
+        self._next += 1
+        return ("new", str(self._next))
+
+    def observe(self, robot: str, stamp: float, events: Iterable[ObjectEvent]
+                ) -> list[ObjectEvent]:
+        """One comparison cycle of ``robot`` (all its current observations). Returns the
+        events confirmed by it: writing events for the World Model and ``PERSON`` events
+        for notifications, each once."""
+        seen: set[tuple[str, str]] = set()
+        for e in events:
+            if e.kind is EventKind.ROBOT:
+                continue
+            key = (self._spatial_track(e) if e.kind in _SPATIAL
+                   else (e.kind.value, str(e.object_id)))
+            t = self.tracks.get(key)
+            c = np.asarray(e.center, np.float64)
+            if t is None:
+                t = Track(key, e.kind, e.object_id, e.name, e.parent, stamp, stamp,
+                          first_centre=c.copy(), centre=c.copy())
+                self.tracks[key] = t
+            elif not t.supporters and not t.emitted:
+                # every robot had stopped seeing it: a flicker starts over
+                t.observations, t.first_seen = 0, stamp
+            if key not in seen:
+                t.observations += 1
+                seen.add(key)
+            t.last_seen = max(t.last_seen, stamp)
+            t.supporters.add(robot)
+            t.withdrawn.discard(robot)
+            t.seen_by.add(robot)
+            t.centre = c
+            t.wander = max(t.wander, float(np.linalg.norm((c - t.first_centre)[:2])))
+            t.size = np.maximum(t.size, np.asarray(e.size, np.float64))
+            t.volume = max(t.volume, e.volume)
+            t.confidence = max(t.confidence, e.confidence)
+            if e.delta is not None:
+                t.deltas[robot] = np.asarray(e.delta, np.float64)
+            if t.kind is EventKind.OBSTACLE and e.kind is EventKind.EXTRA:
+                t.kind, t.name = e.kind, e.name
+        for key in self._by_robot.get(robot, set()) - seen:
+            t = self.tracks.get(key)
+            if t is not None:
+                t.supporters.discard(robot)
+                t.withdrawn.add(robot)
+        self._by_robot[robot] = seen
+        out = [ev for t in sorted(self.tracks.values(), key=lambda t: t.key)
+               if (ev := self._maybe_emit(t)) is not None]
+        self._expire(stamp)
+        return out
+
+    def _maybe_emit(self, t: Track) -> ObjectEvent | None:
+        p = self.params
+        if t.emitted or not t.supporters:
+            return None
+        if t.kind in _SPATIAL and t.wander > p.person_motion:
+            t.person = True
+            t.emitted = True
+            return self._event(t, EventKind.PERSON)
+        if t.kind in _SPATIAL and t.wander > p.still_radius:
+            return None  # not still, not (yet) clearly moving: wait
+        if (t.observations < p.min_observations or t.last_seen - t.first_seen < p.min_seconds
+                or len(t.supporters) <= len(t.withdrawn)):
+            return None
+        if t.object_id is not None:
+            rivals = [o for o in self.tracks.values() if o is not t
+                      and o.object_id == t.object_id and not o.emitted and o.supporters]
+            if any(o.support() >= t.support() for o in rivals):
+                return None
+        delta = None
+        if t.deltas:
+            arr = np.asarray([t.deltas[r] for r in sorted(t.deltas) if r in t.supporters]
+                             or list(t.deltas.values()))
+            med = np.median(arr, axis=0)
+            if float(np.max(np.linalg.norm(arr - med, axis=1))) > p.agree_tolerance:
+                return None
+            delta = med
+        t.emitted = True
+        return self._event(t, t.kind, delta)
+
+    def _event(self, t: Track, kind: EventKind, delta: np.ndarray | None = None
+               ) -> ObjectEvent:
+        c, s = t.centre, t.size
+        return ObjectEvent(
+            kind=kind, object_id=t.object_id, name="person" if kind is EventKind.PERSON
+            else t.name, parent=t.parent,
+            center=(float(c[0]), float(c[1]), float(c[2])),
+            size=(float(s[0]), float(s[1]), float(s[2])),
+            delta=None if delta is None else (float(delta[0]), float(delta[1]),
+                                              float(delta[2])),
+            volume=t.volume, confidence=t.confidence, sources=tuple(sorted(t.seen_by)),
+            observations=t.observations, first_seen=t.first_seen, last_seen=t.last_seen)
+
+    def _expire(self, now: float) -> None:
+        horizon = now - self.params.expire_seconds
+        for key in [k for k, t in self.tracks.items()
+                    if not t.supporters and t.last_seen < horizon]:
+            if not self.tracks[key].emitted:
+                self.expired_unconfirmed += 1
+            del self.tracks[key]
+            for s in self._by_robot.values():
+                s.discard(key)
+
+    def forget_object(self, object_id: str) -> None:
+        """Drop the tracks about ``object_id`` (after the World Model changed it, the old
+        evidence no longer applies)."""
+        for key in [k for k, t in self.tracks.items() if t.object_id == object_id]:
+            del self.tracks[key]
+            for s in self._by_robot.values():
+                s.discard(key)

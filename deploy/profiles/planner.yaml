@@ -1,0 +1,19 @@
+# The planner / World Model server when the site router runs on its own (zenohd.service,
+# octodiff-router.service, or the compose file's `router`): the fleet-wide services as
+# clients of it (deploy/zenoh/server.json5: replace the router address there, or set
+# OCTODIFF_CONNECT=tcp/ROUTER:7447). `server.yaml` is the same with the router included.
+#   octodiff up planner
+description: fleet-wide services (worldmodel scope), client of the site router
+fleet: site1
+robot: worldmodel
+zenoh_config: ../zenoh/server.json5
+restart: {policy: on-failure, initial_backoff: 0.5, max_backoff: 30, stable_after: 10}
+services:
+  # scene graph: merges every robot's changes, publishes worldmodel/delta, answers
+  # worldmodel/state. Set `store: worldmodel.sqlite` (OCTODIFF_STORE) to keep it across
+  # restarts and `worldmodel_file: ...` for the initial scene graph of a new store.
+  - worldmodel
+  # The Rerun bridge subscribes one robot's scan/depth (~18 MB/s at 30 fps VGA) and
+  # map/delta, which then cross the router from that robot: enable it while debugging.
+  # - name: viz
+  #   settings: {robot: r1, rerun_serve: true}
