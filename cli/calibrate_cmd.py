@@ -376,15 +376,22 @@ def pick(
     except (CalibrationError, CloudFormatError, FeedError, ValueError) as e:
         raise _fail(str(e)) from None
     if rrd is not None:
-        _save_picks(rrd, source, px, pts, depth_img)
+        cloud = None
+        if depth_img is None and source.suffix.lower() in (".pcd", ".ply"):
+            from octodiff.common.cloud_io import read_cloud
+
+            cloud = read_cloud(source).valid_points()
+        _save_picks(rrd, source, px, pts, depth_img, cloud)
     typer.echo(json.dumps({"source": str(source),
                            "pixels": [[float(u), float(v)] for u, v in px],
                            "points": [[round(float(c), 5) for c in p] for p in pts]}))
 
 
 def _save_picks(path: Path, source: Path, px: F64, pts: F64,
-                depth: tuple[npt.NDArray[np.uint16], Any, float] | None) -> None:
-    """The frame as a pinhole camera with its depth image, and the picks in 2D and 3D."""
+                depth: tuple[npt.NDArray[np.uint16], Any, float] | None,
+                cloud: npt.NDArray[np.float32] | None) -> None:
+    """The frame (a pinhole camera with its depth image, or the cloud) and the picks, for
+    the Rerun viewer: hovering the image shows the pixel under the pointer."""
     import rerun as rr
 
     rec = rr.RecordingStream("octodiff-calibrate")
@@ -396,6 +403,8 @@ def _save_picks(path: Path, source: Path, px: F64, pts: F64,
                                            resolution=[k.width, k.height]))
         rec.log("camera/image/depth", rr.DepthImage(d, meter=scale))
         rec.log("camera/image/picks", rr.Points2D(px, radii=4.0, colors=[255, 60, 0]))
+    if cloud is not None:
+        rec.log("camera/cloud", rr.Points3D(cloud, radii=0.001))
     rec.log("camera/picked", rr.Points3D(pts, radii=0.005, colors=[255, 60, 0],
                                          labels=[str(source.name)] * len(pts)))
     rec.flush()

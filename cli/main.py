@@ -17,6 +17,7 @@ from octodiff.cli import (
     sim_cmd,
     view_cmd,
     watch_cmd,
+    worldmodel_cmd,
 )
 
 app = typer.Typer(
@@ -42,10 +43,21 @@ app.command("merge", short_help="Fuse a feed's frames into one downsampled cloud
             "frame.")(merge_cmd.merge)
 service_cmd.register(app)  # run, up, router, status, param
 app.add_typer(regions_cmd.app, name="regions")
+app.add_typer(worldmodel_cmd.app, name="worldmodel")
 app.command("watch", short_help="A live terminal view of robots, services, changes and World "
             "Model updates.")(watch_cmd.watch)
 app.command("view", short_help="Open a recording or a live stream in the Rerun viewer with "
             "the project's blueprint.")(view_cmd.view)
+
+
+@app.command("secure-config", add_help_option=False, context_settings={
+    "allow_extra_args": True, "ignore_unknown_options": True},
+    short_help="Write the TLS + password + ACL Zenoh configs of a fleet (deploy/secure).")
+def secure_config(ctx: typer.Context) -> None:
+    """Router, planner and robot configs for a secure fleet; `--help` for the options."""
+    from octodiff.services import secure_config as sc
+
+    raise typer.Exit(sc.main(ctx.args))
 
 
 @app.command()

@@ -114,7 +114,7 @@ def write_cloud(path: Path, points: F64, colors: npt.NDArray[np.uint8] | None) -
     if colors is not None:
         pc.colors = o3d.utility.Vector3dVector(colors.astype(np.float64) / 255.0)
     tmp = path.with_name(f".{path.stem}.partial{path.suffix}")
-    if not o3d.io.write_point_cloud(str(tmp), pc, write_ascii=False):
+    if not o3d.io.write_point_cloud(str(tmp), pc, write_ascii=False):  # type: ignore[arg-type]
         tmp.unlink(missing_ok=True)
         raise OSError(f"{path}: open3d could not write the cloud")
     tmp.replace(path)

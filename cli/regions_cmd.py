@@ -4,6 +4,7 @@
     octodiff regions list regions.yaml [--format table|json]
     octodiff regions add regions.yaml --id slot-4 --state free --box 0,0,0,0.4,0.3,0.3
     octodiff regions remove regions.yaml --id slot-4 --robot r1 --fleet lab
+    octodiff regions from-worldmodel regions.yaml --worldmodel wm.json
 
 The file is the source of truth: every command validates the whole edited model first (a bad
 box, a repeated or unknown id: exit 2, the file untouched), then writes it whole (a temporary
@@ -11,8 +12,8 @@ file renamed over it). With ``--robot`` the new model then goes to that robot's 
 as its live ``regions`` parameter and the command waits for the comparator to confirm (no
 answer or refused: exit 1; the file keeps the edit). Each edit prints one JSON line.
 
-A new way of making regions (``from-worldmodel``) is one more command: build a
-:class:`RegionModel`, then ``_commit(model, file, live)``.
+``from-worldmodel`` makes the whole file from a World Model (box, pallet, obstacle and rack
+structure nodes occupied, aisles free: :mod:`octodiff.common.worldmodel_regions`).
 """
 
 from __future__ import annotations
@@ -247,3 +248,43 @@ def remove(
         raise _fail(f"{file}: no region with id {region_id!r} (known: {known})")
     model.remove(rid)
     _commit(model, file, live, removed=region_id)
+
+
+@app.command("from-worldmodel")
+def from_worldmodel(
+    file: _File,
+    worldmodel: Annotated[Path, typer.Option("--worldmodel", "-w", help="World Model JSON "
+                                             "(`octodiff worldmodel export` / `sample`)")],
+    aisle_band: Annotated[float, typer.Option(help="width of the free band along each aisle, "
+                                              "m")] = 0.6,
+    search_region: Annotated[str | None, typer.Option(
+        "--search-region", help="x0,y0,z0,x1,y1,z1: where changes are looked for")] = None,
+    robot: _Robot = None,
+    fleet: _Fleet = None,
+    comparator: _Comparator = "comparator",
+    zenoh_config: _ZConfig = None,
+    mode: _Mode = None,
+    connect: _Connect = None,
+    multicast: _Multicast = None,
+    timeout: _Timeout = 5.0,
+) -> None:
+    """Regions from a World Model: every box, pallet and obstacle (and a rack's structure)
+    occupied, the aisles and empty slots free; region ids are the node ids. Replaces FILE."""
+    from octodiff.common.regions import parse_box
+    from octodiff.common.scene_graph import SceneGraph, SceneGraphError
+    from octodiff.common.worldmodel_regions import regions_from_worldmodel
+
+    live = _live(robot, fleet, comparator, zenoh_config, mode, connect, multicast, timeout)
+    try:
+        graph, rev = SceneGraph.load(worldmodel)
+    except (OSError, SceneGraphError) as e:
+        raise _fail(str(e)) from None
+    sr = None
+    if search_region is not None:
+        try:
+            lo, hi = parse_box(search_region)
+        except ValueError as e:
+            raise _fail(f"--search-region {search_region!r}: {e}") from None
+        sr = [*lo, *hi]
+    model = regions_from_worldmodel(graph, aisle_band=aisle_band, search_region=sr)
+    _commit(model, file, live, worldmodel=str(worldmodel), worldmodel_revision=rev)

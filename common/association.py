@@ -9,8 +9,8 @@ inside the object's box grown by ``margin``.
 
 Rules, in order, for one cycle of one robot (:func:`associate`):
 
-1. **Another robot**: an exceeding report fitting a robot's known box at that time is that
-   robot (``ROBOT``: not a change).
+1. **Another robot**: an exceeding report fitting a robot's known boxes (its recent poses)
+   is that robot (``ROBOT``: not a change).
 2. **Back**: an exceeding report fitting a *removed* solid, covering a good part of it
    (``back_coverage``), is that object ``RETURNED``.
 3. **Content**: a report fitting a box whose footprint it stays inside (``content_margin``
@@ -32,7 +32,7 @@ missing partner, are explained already (counted, not reported).
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,7 +40,7 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from octodiff.common.change_report import ChangeKind, ChangeReport
-from octodiff.common.scene_graph import SceneGraph
+from octodiff.common.scene_graph import SceneGraph, SceneNode
 from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
 
 __all__ = ["AssociationParams", "CycleResult", "WorldIndex", "associate",
@@ -88,6 +88,9 @@ class WorldIndex:
     hi: FloatArray
     rack: list[str | None]  # the rack each object belongs to
     fill: FloatArray  # box fill (1 when not a box / unknown)
+    # select() answers, kept: every cycle asks the same few (read-only arrays)
+    _selected: dict[tuple[tuple[str, ...], bool | None], npt.NDArray[np.intp]] = field(
+        default_factory=dict, init=False, repr=False, compare=False)
 
     @classmethod
     def of(cls, graph: SceneGraph) -> WorldIndex:
@@ -106,11 +109,40 @@ class WorldIndex:
                 fill[k] = float(f)
         return cls(ids, names, present, lo, hi, racks, fill)
 
+    def patched(self, old: SceneGraph, new: SceneGraph, changed: Iterable[SceneNode]
+                ) -> WorldIndex | None:
+        """The index of ``new`` made from this one (the index of ``old``) when every node in
+        ``changed`` (what differs between them) kept its type, parent, origin and bounding
+        volume, so only its state and fill can differ: most updates (a box missing, back,
+        emptied). Building the index takes ~10 ms, this ~0.1 ms. ``None`` when that does
+        not hold (a move, a new node): build it with :meth:`of`."""
+        pos = {i: k for k, i in enumerate(self.ids)}
+        present, fill = self.present.copy(), self.fill.copy()
+        for n in changed:
+            o = old.get(n.id)
+            if o is None or (o.name, o.parent, o.origin, o.bounding_volume) != (
+                    n.name, n.parent, n.origin, n.bounding_volume):
+                return None
+            k = pos.get(n.id)
+            if k is None:  # not indexed before, and nothing that decides that changed
+                continue
+            present[k] = n.state == "present"
+            f = n.properties.get("fill")
+            fill[k] = float(f) if isinstance(f, int | float) and not isinstance(f, bool) else 1.0
+        return WorldIndex(list(self.ids), list(self.names), present, self.lo, self.hi,
+                          list(self.rack), fill)
+
     def select(self, names: Sequence[str], present: bool | None = True) -> npt.NDArray[np.intp]:
-        m = np.isin(np.asarray(self.names, dtype=object), list(names))
-        if present is not None:
-            m &= self.present == present
-        return np.flatnonzero(m)
+        key = (tuple(names), present)
+        got = self._selected.get(key)
+        if got is None:
+            m = np.isin(np.asarray(self.names, dtype=object), list(names))
+            if present is not None:
+                m &= self.present == present
+            got = np.flatnonzero(m)
+            got.setflags(write=False)
+            self._selected[key] = got
+        return got
 
 
 def _fit(lo: FloatArray, hi: FloatArray, olo: FloatArray, ohi: FloatArray) -> FloatArray:
@@ -188,7 +220,11 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     # 1. other robots
     for x in exceeding:
         for name, (rlo, rhi) in (robots or {}).items():
-            if float(_fit(x.lo, x.hi, np.asarray(rlo) - g, np.asarray(rhi) + g)) >= p.fit:
+            # a robot may be given as several boxes (its recent poses: the trail it leaves
+            # in a map); their summed overlap is the share of the report they explain
+            cover = float(np.sum(_fit(x.lo, x.hi, np.atleast_2d(rlo) - g,
+                                      np.atleast_2d(rhi) + g)))
+            if min(cover, 1.0) >= p.fit:
                 out.events.append(_event(EventKind.ROBOT, x, source=source, stamp=stamp,
                                          object_id=name, name="robot"))
                 x.used = True

@@ -204,15 +204,16 @@ def solve_hand_eye(
 # --------------------------------------------------------------------------------------------
 
 
-def _pixels(pixels: npt.ArrayLike, width: int, height: int) -> F64:
+def _pixels(pixels: npt.ArrayLike, width: int, height: int, names: list[str] | None) -> F64:
     px = np.asarray(pixels, dtype=np.float64)
     if px.ndim != 2 or px.shape[1] != 2:
         raise CalibrationError(f"pixels must be (N, 2) [u, v] pairs, got shape {px.shape}")
     for i, (u, v) in enumerate(px):
         if not (math.isfinite(u) and math.isfinite(v)
                 and -0.5 <= u < width - 0.5 and -0.5 <= v < height - 0.5):
+            label = names[i] if names is not None and i < len(names) else str(i)
             raise CalibrationError(
-                f"pick {i} at ({u:g}, {v:g}) is outside the {width}x{height} image"
+                f"pick {label} at ({u:g}, {v:g}) is outside the {width}x{height} image"
             )
     return px
 
@@ -236,8 +237,8 @@ def _plane_picks(
     with np.errstate(all="ignore"):
         med = np.nanmedian(np.where(ok.any(axis=1, keepdims=True), z, 0.0), axis=1)
     # pixels on another surface (the window straddles an edge) would tilt the plane
-    ok &= np.abs(np.nan_to_num(z, nan=np.inf) - med[:, None]) <= np.maximum(0.02, 0.05 * med)[
-        :, None]
+    tol = np.maximum(0.02, 0.05 * med)[:, None]
+    ok &= np.abs(np.nan_to_num(z, nan=np.inf) - med[:, None]) <= tol
     n = ok.sum(axis=1)
     for i in np.flatnonzero(n < min_valid):
         raise CalibrationError(
@@ -285,7 +286,7 @@ def pick_in_depth(
     ``depth_scale`` per metre; 0 / NaN = no depth): the ray through each pick meets the plane
     fitted to its ``(2 radius + 1)^2`` window. ``names`` label the picks in errors."""
     k = intrinsics
-    px = _pixels(pixels, k.width, k.height)
+    px = _pixels(pixels, k.width, k.height, names)
     if radius < 1:
         raise CalibrationError(f"radius must be >= 1, got {radius}")
     grid = depth_to_points(depth, k, depth_scale).reshape(k.height, k.width, 3)
@@ -329,7 +330,7 @@ def pick_in_cloud(
         raise CalibrationError(f"an organised cloud must be (H, W, 3), got shape {grid.shape}")
     if radius < 1:
         raise CalibrationError(f"radius must be >= 1, got {radius}")
-    px = _pixels(pixels, grid.shape[1], grid.shape[0])
+    px = _pixels(pixels, grid.shape[1], grid.shape[0], names)
     fx, cx, fy, cy = _pinhole_from_cloud(grid)
     rays = np.stack([(px[:, 0] - cx) / fx, (px[:, 1] - cy) / fy, np.ones(px.shape[0])], axis=1)
     return _plane_picks(grid, px, rays, radius, min_valid, max_plane_rms, names)
@@ -481,19 +482,17 @@ def save_calibration(path: str | Path, result: HandEyeResult, parent: str = "ee"
     """Write ``result`` as a :class:`CalibrationFile` (atomically: a failed write leaves any
     earlier file as it was)."""
     t = result.transform(parent, child)
-    rpy = np.degrees(matrix_to_rpy(t.matrix()))
-    f = CalibrationFile(
-        parent=parent, child=child, translation=tuple(round(v, 7) for v in t.translation),
-        rotation=tuple(round(v, 9) for v in t.rotation),
-        rpy_deg=(float(rpy[0]), float(rpy[1]), float(rpy[2])),
-        residual_rms_mm=round(result.rms * 1000, 3), residual_max_mm=round(result.max * 1000, 3),
-        observations=result.observations,
-    )
-    # the rounded quaternion defines the rotation; rpy is re-derived so the two agree exactly
-    assert f.rotation is not None
-    rpy = np.degrees(matrix_to_rpy(quat_to_matrix(f.rotation)))
-    f = f.model_copy(update={"rpy_deg": tuple(round(float(v), 6) for v in rpy)})
-    CalibrationFile.model_validate(f.model_dump())
+    q = tuple(round(v, 9) for v in t.rotation)
+    # rpy is derived from the rounded quaternion, so the two agree when read back
+    rpy = np.degrees(matrix_to_rpy(quat_to_matrix(q)))
+    f = CalibrationFile.model_validate({
+        "parent": parent, "child": child,
+        "translation": [round(v, 7) for v in t.translation], "rotation": q,
+        "rpy_deg": [round(float(v), 6) + 0.0 for v in rpy],  # + 0.0: no "-0.0"
+        "residual_rms_mm": round(result.rms * 1000, 3),
+        "residual_max_mm": round(result.max * 1000, 3),
+        "observations": result.observations,
+    })
     p = Path(path)
     tmp = p.with_name(p.name + ".tmp")
     head = f"# {parent} -> {child} hand-eye calibration (octodiff calibrate solve)\n"

@@ -480,6 +480,8 @@ def read_pcd_header(path: PathLike) -> PcdHeader:
     return header
 
 
+# LZF's longest back-reference copies 264 bytes and costs 3: no stream unpacks further.
+_LZF_MAX_RATIO = 88
 # What a PCD field may be (PCL's TYPE letter -> allowed SIZEs), as PCL and open3d read them.
 _PCD_TYPE_SIZES = {"F": (4, 8), "I": (1, 2, 4, 8), "U": (1, 2, 4, 8)}
 
@@ -540,6 +542,12 @@ def _check_pcd_payload(p: Path, f: Any, h: PcdHeader) -> None:
         if uncomp != expected:
             raise CloudFormatError(
                 f"{p}: binary_compressed PCD unpacks to {uncomp} bytes, header needs {expected}"
+            )
+        if uncomp > _LZF_MAX_RATIO * comp:
+            # the decoder allocates the unpacked size first: refuse what LZF cannot produce
+            raise CloudFormatError(
+                f"{p}: binary_compressed PCD claims {uncomp} bytes from {comp} compressed, "
+                f"more than LZF can unpack (at most {_LZF_MAX_RATIO}x)"
             )
         if remaining - 8 < comp:
             raise CloudFormatError(

@@ -208,9 +208,10 @@ class ArraySpec:
 
     def _validate(self, value: Any, info: core_schema.ValidationInfo) -> npt.NDArray[Any]:
         allowed = self.dtypes()
+        wire = info.context is not None and bool(info.context.get(_WIRE))
         if isinstance(value, Mapping):
-            arr = _decode_array(value, allowed, self.max_bytes)
-        elif info.context is not None and info.context.get(_WIRE):
+            arr = _decode_array(value, allowed, self.max_bytes, wire)
+        elif wire:
             raise ValueError(
                 f"expected an encoded array {{'{_ND}': true, 'dtype', 'shape', 'data'}}, "
                 f"got {type(value).__name__}"
@@ -265,7 +266,8 @@ def _encode_array(a: npt.NDArray[Any]) -> dict[str, Any]:
 
 
 def _decode_array(
-    value: Mapping[Any, Any], allowed: tuple[np.dtype[Any], ...], max_bytes: int | None
+    value: Mapping[Any, Any], allowed: tuple[np.dtype[Any], ...], max_bytes: int | None,
+    wire: bool = False,
 ) -> npt.NDArray[Any]:
     keys = set(value.keys())
     if keys != {_ND, "dtype", "shape", "data"}:
@@ -285,6 +287,8 @@ def _decode_array(
     if not all(type(n) is int and n >= 0 for n in shape):
         raise ValueError("array shape must hold non-negative ints")
     data = value["data"]
+    if isinstance(data, str) and wire:
+        raise ValueError("array data must be msgpack bin (base64 text is the JSON form), got str")
     if isinstance(data, str):  # JSON form (model_validate_json): base64
         try:
             data = base64.b64decode(data, validate=True)

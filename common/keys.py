@@ -117,6 +117,9 @@ TOPICS: tuple[TopicSpec, ...] = (
     TopicSpec("tf", "robot", "tf", "pub/sub", "octodiff.TFMessage",
               "robot state (arm, odometry), sim / replay", "ingest",
               "time-stamped transforms world -> base -> mount -> camera"),
+    TopicSpec("pose", "robot", "pose", "pub/sub", "octodiff.RobotPose",
+              "ingest (from tf, every `pose_period` s)", "worldmodel (planner), viewer",
+              "the robot's base pose and size: its own body is no change for the others"),
     TopicSpec("scan/depth", "robot", "scan/depth", "pub/sub", "octodiff.PosedDepth",
               "ingest", "mapper, viewer",
               "depth frame with its world-from-camera pose at its stamp (for the mapper)"),
@@ -276,6 +279,10 @@ class RobotKeys:
     @property
     def tf(self) -> str:
         return self._k("tf")
+
+    @property
+    def pose(self) -> str:
+        return self._k("pose")
 
     @property
     def scan_depth(self) -> str:

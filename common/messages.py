@@ -13,7 +13,7 @@ from typing import Annotated, ClassVar, Literal
 
 import numpy as np
 import numpy.typing as npt
-from pydantic import Field, model_validator
+from pydantic import Field, FiniteFloat, PositiveFloat, model_validator
 
 from octodiff.common.camera import Intrinsics
 from octodiff.common.codec import ArraySpec, Message
@@ -125,3 +125,27 @@ class TFMessage(Message):
     def stamp(self) -> float:
         """The newest stamp of the batch."""
         return max(t.stamp for t in self.transforms)
+
+
+class RobotPose(Message):
+    """Where a robot's base is (world frame) and how big it is: the planner tells another
+    robot's cluster from a change with it (the seed: "another robot, its pose is in the World
+    Model"). The robot occupies the box ``size`` = (length, width, height) centred on
+    ``xyz`` in x-y, yawed by ``yaw``, from the floor (``xyz[2]``) up."""
+
+    SCHEMA: ClassVar[str] = "octodiff.RobotPose"
+    VERSION: ClassVar[int] = 1
+
+    stamp: FiniteFloat
+    robot: str = Field(min_length=1, max_length=64)
+    xyz: tuple[FiniteFloat, FiniteFloat, FiniteFloat]
+    yaw: FiniteFloat = 0.0
+    size: tuple[PositiveFloat, PositiveFloat, PositiveFloat] = (0.9, 0.6, 1.2)
+
+    def box(self) -> tuple[npt.NDArray[np.float64], npt.NDArray[np.float64]]:
+        """The world axis-aligned box of the robot."""
+        c, s = np.cos(self.yaw), np.sin(self.yaw)
+        hx, hy = self.size[0] / 2, self.size[1] / 2
+        ex, ey = abs(c) * hx + abs(s) * hy, abs(s) * hx + abs(c) * hy
+        x, y, z = self.xyz
+        return (np.array([x - ex, y - ey, z]), np.array([x + ex, y + ey, z + self.size[2]]))

@@ -16,6 +16,7 @@ into a scratch grid by compiled parallel code and applied block by block.
 from __future__ import annotations
 
 import enum
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -81,6 +82,14 @@ def _as_origin(origin: npt.ArrayLike) -> npt.NDArray[np.float32]:
     if o.shape != (3,) or not np.all(np.isfinite(o)):
         raise ValueError(f"origin must be 3 finite numbers, got {origin!r}")
     return o.astype(np.float32)
+
+
+def _as_max_range(max_range: float) -> float:
+    # NaN would clip every ray end to NaN and size the scan's key box from garbage (a hang)
+    r = float(max_range)
+    if math.isnan(r):
+        raise ValueError("max_range must be a number (negative: unlimited), got NaN")
+    return r
 
 
 def _estimate_focal(grid: np.ndarray, origin: np.ndarray) -> float:
@@ -149,6 +158,7 @@ class OccupancyMap:
         """
         pts = _as_points(points)
         o = _as_origin(origin)
+        max_range = _as_max_range(max_range)
         okey = np.floor(o.astype(np.float64) / self.resolution) + KEY_OFFSET
         if not ((okey >= 0) & (okey <= MAX_KEY)).all():
             raise ValueError(f"origin {o.tolist()} is outside the map's key space")
@@ -214,6 +224,7 @@ class OccupancyMap:
         h, w = grid.shape[:2]
         pts = _as_points(grid.reshape(-1, 3))
         o = _as_origin(origin)
+        max_range = _as_max_range(max_range)
         if focal is None:
             focal = _estimate_focal(pts.reshape(h, w, 3), o)
         if not (focal > 0 and np.isfinite(focal)):

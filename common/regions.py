@@ -109,13 +109,16 @@ def _printable(text: str, limit: int) -> str:
     return text if len(text) <= limit else f"{text[:limit]}... ({len(text)} chars)"
 
 
-def format_validation_error(e: ValidationError) -> str:
-    """Pydantic's errors as one line: ``field.path: message; other.field: message``."""
+def format_validation_error(e: ValidationError, limit: int = 10) -> str:
+    """Pydantic's errors as one line: ``field.path: message; other.field: message`` (the
+    first ``limit``, then how many more)."""
     parts = []
-    for err in e.errors():
-        msg = str(err["msg"]).replace("\n", " ")
+    errs = e.errors()
+    for err in errs[:limit]:
+        msg = _printable(str(err["msg"]).replace("\n", " "), 300)
         parts.append(f"{_loc(err['loc'])}: {msg}")
-    return "; ".join(parts)
+    more = f" (+{len(errs) - limit} more)" if len(errs) > limit else ""
+    return "; ".join(parts) + more
 
 
 class SearchRegion(BaseModel):
@@ -239,7 +242,9 @@ class RegionModel(BaseModel):
                 dup.append(r.id)
             seen.add(r.id)
         if dup:
-            raise ValueError(f"region ids must be unique, repeated: {sorted(map(str, dup))}")
+            shown = sorted({_printable(str(d), 64) for d in dup})
+            more = f" (+{len(shown) - 10} more)" if len(shown) > 10 else ""
+            raise ValueError(f"region ids must be unique, repeated: {shown[:10]}{more}")
         return regions
 
     @field_serializer("search_region")

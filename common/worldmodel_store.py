@@ -82,10 +82,19 @@ class WorldModelStore:
             raise ValueError(f"revision {update.revision} is already stored") from None
 
     def note_robot(self, robot: str, stamp: float) -> None:
-        with self._tx():
-            self._db.execute(
-                "INSERT INTO robots VALUES (?, ?) ON CONFLICT(robot) DO UPDATE SET "
-                "last_stamp = max(last_stamp, excluded.last_stamp)", (robot, stamp))
+        """Keep ``robot``'s newest report stamp. Committed to the WAL without an fsync of
+        its own (the planner calls this for every report: 200 fsyncs/s at 100 robots were
+        most of its time): it survives a killed process, and the next :meth:`append`'s
+        fsync makes it power-safe too. Lost on power loss before that, it costs nothing:
+        a report taken again is rejected by the merge rule as a duplicate."""
+        self._db.execute("PRAGMA synchronous=NORMAL")
+        try:
+            with self._tx():
+                self._db.execute(
+                    "INSERT INTO robots VALUES (?, ?) ON CONFLICT(robot) DO UPDATE SET "
+                    "last_stamp = max(last_stamp, excluded.last_stamp)", (robot, stamp))
+        finally:
+            self._db.execute("PRAGMA synchronous=FULL")
 
     def compact(self, wm: WorldModel) -> None:
         """Make ``wm`` (which must hold every stored update) the new base."""

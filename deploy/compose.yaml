@@ -1,4 +1,4 @@
-# An octodiff site in containers: the Zenoh router, the planner (World Model + Rerun bridge)
+# An octodiff site in containers: the Zenoh router, the planner (World Model service)
 # and one robot's pipeline (ingest -> mapper -> comparator -> clusterer on one session).
 #
 #   docker compose -f deploy/compose.yaml up --build
@@ -8,7 +8,9 @@
 # multicast. Host folders: ./var/<service> holds what must survive a restart (World Model
 # store, the robot's model map and mapper snapshot). The robot's camera driver (or
 # `octodiff replay run.mcap --connect tcp/<host>:7447`) publishes camera/depth and tf under
-# octodiff/site1/r1/ through the router.
+# octodiff/site1/r1/ through the router: here the camera crosses the router; on a real robot
+# run its pipeline with the robot-threads profile instead (docs/deployment.md), which lets
+# the driver connect to the robot's own session.
 #
 # Adding a robot: copy the `robot-r1` block to `robot-r2`, change OCTODIFF_ROBOT and the
 # volume folder, and give it its own model map. Each robot is a client of the router, so
@@ -62,8 +64,8 @@ services:
       # OCTODIFF_WORLDMODEL_FILE: /var/lib/octodiff/worldmodel.json  # a new store starts here
     volumes:
       - ./var/planner:/var/lib/octodiff
-    ports:
-      - "9876:9876"  # Rerun gRPC: rerun --connect rerun+http://<host>:9876/proxy
+    # with `viz` enabled in planner.yaml (rerun_serve), publish its gRPC port too:
+    # ports: ["9876:9876"]    # rerun --connect rerun+http://<host>:9876/proxy
 
   robot-r1:
     <<: *octodiff

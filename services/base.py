@@ -615,8 +615,11 @@ class Service(Generic[S, P]):
 
     def publish(self, key: str, message: Message) -> None:
         """Encode ``message`` and put it on ``key`` (relative keys are under the scope)."""
+        self.publish_bytes(key, encode(message, max_bytes=self.settings.max_message_bytes))
+
+    def publish_bytes(self, key: str, data: bytes) -> None:
+        """Put an already encoded message on ``key`` (counted like :meth:`publish`)."""
         k = self.resolve_key(key)
-        data = encode(message, max_bytes=self.settings.max_message_bytes)
         pub = self._publisher(k)
         with self._lock:  # counted first: whoever receives it sees the count
             st = self._out[k]

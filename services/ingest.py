@@ -18,6 +18,10 @@ of the queue, or older than the buffered transforms) is counted (metric
 ``skipped_no_pose``) and skipped. A dynamic sample for an edge that is already static is
 ignored (counted as ``tf_rejected``).
 
+Every ``pose_period`` seconds of sensor time it also publishes the robot's base pose
+(``world_frame -> base_frame`` at the newest ``tf`` stamp) as a :class:`RobotPose` on
+``pose``, which the planner uses to tell this robot's body from a change seen by others.
+
 Why :class:`PosedDepth` rather than a world cloud for depth cameras: at 30 fps a VGA frame is
 0.6 MB as a depth image but 3.7 MB as a float32 cloud, the back-projection is cheaper done
 once in the mapper than encoded, sent and decoded, and the mapper's fast mode
@@ -39,7 +43,7 @@ from octodiff.common.camera import Intrinsics, transform_points
 from octodiff.common.frames import FrameTree, FrameTreeError
 from octodiff.common.keys import RobotKeys
 from octodiff.common.map_messages import PosedDepth
-from octodiff.common.messages import DepthImage, PointCloud, TFMessage
+from octodiff.common.messages import DepthImage, PointCloud, RobotPose, TFMessage
 from octodiff.services.base import Service, ServiceSettings
 
 __all__ = ["IngestParams", "IngestService", "IngestSettings", "subsample_depth"]
@@ -65,6 +69,11 @@ class IngestSettings(ServiceSettings):
     #: a hand-eye calibration file (`octodiff calibrate solve`): its edge (``ee -> camera``)
     #: is a static transform that replaces the one the robot broadcasts on ``tf``
     calibration_file: Path | None = None
+    #: publish the robot's base pose (``pose``) at most every this many seconds (0: never)
+    pose_period: float = Field(0.5, ge=0.0)
+    base_frame: str = "base"
+    #: the robot's body, length x width x height (m), for the planner's "another robot"
+    robot_size: tuple[float, float, float] = (0.9, 0.6, 1.2)
 
 
 def subsample_depth(depth: np.ndarray, k: Intrinsics, stride: int
@@ -107,6 +116,24 @@ class IngestService(Service[IngestSettings, IngestParams]):
         self.subscribe(rk.depth, DepthImage, self.on_depth)
         self.subscribe(rk.cloud, PointCloud, self.on_cloud)
         self.every(min(0.25, self.settings.pending_timeout / 2), self.expire)
+        self.out_pose = rk.pose
+        self._last_pose = -np.inf
+        if s.pose_period > 0:
+            self.declare_publisher(self.out_pose)
+
+    def _publish_pose(self, stamp: float) -> None:
+        """The base pose at ``stamp`` (sensor time), rate-capped by ``pose_period``."""
+        s = self.settings
+        if s.pose_period <= 0 or stamp - self._last_pose < s.pose_period:
+            return
+        try:
+            m = self.tree.lookup(s.world_frame, s.base_frame, stamp)
+        except FrameTreeError:
+            return  # no base frame in this robot's tree (a fixed camera): nothing to say
+        self._last_pose = stamp
+        self.publish(self.out_pose, RobotPose(
+            stamp=stamp, robot=self.scope, xyz=(float(m[0, 3]), float(m[1, 3]), float(m[2, 3])),
+            yaw=float(np.arctan2(m[1, 0], m[0, 0])), size=s.robot_size))
 
     def on_tf(self, msg: TFMessage, key: str) -> None:
         for t in msg.transforms:
@@ -120,6 +147,8 @@ class IngestService(Service[IngestSettings, IngestParams]):
                 if self.tf_rejected == 1:
                     self.log.warning("transform ignored: %s (counted)", e)
         self.retry()
+        if not msg.static:
+            self._publish_pose(msg.stamp)
 
     def _skip(self, msg: DepthImage | PointCloud, why: str) -> None:
         self.skipped += 1

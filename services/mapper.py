@@ -8,6 +8,11 @@
   queue (they are integrated first and share the delta, so a mapper that fell behind spends
   its time integrating; changes are held at most ``MAX_HOLD_S`` that way), and at most one
   per ``delta_period`` seconds (a rate cap: a timer sends what the cap held back).
+* Delta numbers (``seq``) of a run start at its start time in Unix milliseconds, not at 0:
+  a restarted mapper's deltas then number after its previous run's, so the comparator's
+  replica sees a gap and re-syncs from ``map/full``, rather than dropping them as deltas it
+  already applied (this holds while a run averages under one delta per millisecond; each
+  needs an integrated scan).
 * ``map/full`` answers a :class:`MapSnapshot` with the map as ``.bt`` bytes; a selector
   parameter ``bbox=x0,y0,z0,x1,y1,z1`` limits it to the leaves intersecting that box.
   Pending changes are flushed as a delta first, so ``snapshot.seq`` + later deltas is exact.
@@ -150,7 +155,7 @@ class MapperService(Service[MapperSettings, MapperParams]):
         rk = self.keys
         assert isinstance(rk, RobotKeys)
         s = self.settings
-        self.seq = 0
+        self.seq = time.time_ns() // 1_000_000  # after any earlier run's (module doc)
         self.scans = 0
         self.stamp = 0.0
         self.integrate_s = 0.0

@@ -110,13 +110,8 @@ def _rule(rule_id: str, messages: Sequence[str], flows: Sequence[str],
             "permission": "allow", "key_exprs": list(key_exprs)}
 
 
-def access_control(fleet: str, robots: Iterable[str], *,
-                   robot_proposals: bool = False) -> dict[str, Any]:
-    """The router's ``access_control`` section (default deny) for ``fleet`` and ``robots``.
-
-    ``robot_proposals``: also let robots put on ``worldmodel/updates`` (the key scheme's
-    channel for robots' proposed World Model updates), and only there. Off by default: then
-    only the planner writes any ``worldmodel`` key."""
+def access_control(fleet: str, robots: Iterable[str]) -> dict[str, Any]:
+    """The router's ``access_control`` section (default deny) for ``fleet`` and ``robots``."""
     fleet = _fleet(fleet)
     names = _robots(robots)
     wm = K.WorldModelKeys(fleet)
@@ -130,9 +125,6 @@ def access_control(fleet: str, robots: Iterable[str], *,
         _rule("planner-params", ["put"], ["ingress"], [K.fleet_selector(fleet, "params")]),
     ]
     robot_rules = ["worldmodel-read-in", "worldmodel-read-out"]
-    if robot_proposals:
-        rules.append(_rule("robot-proposals", ["put"], ["ingress"], [wm.updates]))
-        robot_rules.append("robot-proposals")
     subjects = [{"id": PLANNER, "cert_common_names": [PLANNER], "usernames": [PLANNER]}]
     policies: list[dict[str, Any]] = [{
         "id": PLANNER,
@@ -155,8 +147,7 @@ def _tls_only() -> dict[str, Any]:
 
 
 def router_config(fleet: str, robots: Iterable[str], certs: str | Path, *,
-                  listen: Sequence[str] = DEFAULT_LISTEN,
-                  robot_proposals: bool = False) -> dict[str, Any]:
+                  listen: Sequence[str] = DEFAULT_LISTEN) -> dict[str, Any]:
     """The router's config: TLS listeners only, client certificates required (mTLS), the
     ``passwords.txt`` dictionary of ``certs``, and :func:`access_control`. Paths are written
     as given (a relative ``certs`` is resolved from the router's working directory)."""
@@ -176,7 +167,7 @@ def router_config(fleet: str, robots: Iterable[str], certs: str | Path, *,
             }},
             "auth": {"usrpwd": {"dictionary_file": str(c / PASSWORDS_FILE)}},
         },
-        "access_control": access_control(fleet, robots, robot_proposals=robot_proposals),
+        "access_control": access_control(fleet, robots),
     }
 
 
@@ -268,7 +259,6 @@ def write_configs(fleet: str, robots: Sequence[str], certs: str | Path,
                   out: str | Path | None = None, *,
                   listen: Sequence[str] = DEFAULT_LISTEN,
                   connect: Sequence[str] = DEFAULT_CONNECT,
-                  robot_proposals: bool = False,
                   example: bool = False) -> list[Path]:
     """Write ``router.json5``, ``planner.json5`` and one ``<robot>.json5`` per robot into
     ``out`` (default: ``certs``), the clients' passwords read from ``certs/passwords.txt``.
@@ -277,7 +267,7 @@ def write_configs(fleet: str, robots: Sequence[str], certs: str | Path,
     before the first file is written; the paths written are returned."""
     names = _robots(robots)
     dest = Path(certs if out is None else out)
-    router = router_config(fleet, names, certs, listen=listen, robot_proposals=robot_proposals)
+    router = router_config(fleet, names, certs, listen=listen)
     pw: dict[str, str | None]
     if example:
         pw = {PLANNER: None, names[0]: None}
@@ -321,16 +311,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                     help=f"router endpoint (repeatable; default {DEFAULT_LISTEN[0]})")
     ap.add_argument("--connect", action="append",
                     help=f"clients' router endpoint (repeatable; default {DEFAULT_CONNECT[0]})")
-    ap.add_argument("--robot-proposals", action="store_true",
-                    help="let robots put on worldmodel/updates")
     ap.add_argument("--example", action="store_true",
                     help="password-free example files (robot.json5 for the first robot)")
     a = ap.parse_args(argv)
     try:
         paths = write_configs(a.fleet, a.robots, a.certs, a.out,
                               listen=a.listen or DEFAULT_LISTEN,
-                              connect=a.connect or DEFAULT_CONNECT,
-                              robot_proposals=a.robot_proposals, example=a.example)
+                              connect=a.connect or DEFAULT_CONNECT, example=a.example)
     except SecureConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -106,7 +106,7 @@ class VizSettings(ServiceSettings):
     rerun_connect: str | None = None
     rerun_serve: bool = False  # serve the data on a gRPC port from this process
     rerun_grpc_port: int = Field(9876, ge=1, le=65535)
-    #: the web viewer's HTTP port with ``rerun_serve`` (0: any free port; -1: no web viewer)
+    #: the web viewer's HTTP port with ``rerun_serve`` (-1: no web viewer)
     rerun_web_port: int = Field(9090, ge=-1, le=65535)
     application_id: str = APPLICATION_ID
     queue_size: int = Field(256, ge=1, le=1_000_000)
@@ -227,8 +227,18 @@ class VizService(Service[VizSettings, VizParams]):
 
     # ---- handlers ---------------------------------------------------------------------------
 
-    def _at(self, stamp: float) -> None:
-        """Set the time of what is logged next; regions waiting for a first stamp go out."""
+    def _at(self, stamp: float, sensor: bool = True) -> None:
+        """Set the time of what is logged next; regions waiting for a first stamp go out.
+
+        One timeline has one type, so the first sensor stamp decides (Unix time or seconds of
+        a simulated run). What has no sensor time (``sensor=False``: the World Model's
+        stamps are the planner's wall clock), no stamp (0) or a stamp of the other kind is
+        shown at the newest sensor time instead."""
+        unix = stamp > 1e8
+        if not sensor or stamp <= 0 or (self.stamp is not None and unix != (self.stamp > 1e8)):
+            if self.stamp is None:
+                return  # nothing to place it at yet: it goes on log_time only
+            stamp = self.stamp
         self.stamp = stamp if self.stamp is None else max(self.stamp, stamp)
         _set_time(self.rec, stamp)
         if self.regions_pending is not None:
@@ -366,8 +376,8 @@ class VizService(Service[VizSettings, VizParams]):
     def _log_wm(self, stamp: float) -> None:
         g = self.wm.graph
         ids, lo, hi = g.world_boxes(n.id for n in g if n.name in WM_OBJECT_NAMES)
-        # a state without a stamp (0) goes at the newest time seen, not at the start
-        self._at(stamp if stamp > 0 or self.stamp is None else self.stamp)
+        # the World Model's stamps are the planner's clock: shown at the newest sensor time
+        self._at(stamp, sensor=False)
         self.rec.log("world/worldmodel/objects", rr.Boxes3D(
             centers=(lo + hi) / 2, sizes=hi - lo,
             colors=[(60, 200, 90) if g[i].state == "present" else (120, 120, 120)

@@ -9,6 +9,9 @@ The service (scope ``worldmodel``):
   into object observations, the :class:`Confirmer` keeps those that persist and agree, and
   :meth:`WorldModel.accept` applies the merge rule; each accepted update is **written to the
   store before it is announced** on ``worldmodel/delta``;
+* keeps each robot's recent poses (``pose``, :class:`RobotPose`: the last
+  ``robot_trail_seconds`` of them) so a cluster another robot's body or trail makes is not
+  a change;
 * publishes operator :class:`Notification` s on ``worldmodel/notify`` (pallet out of its
   area or missing, rack nudged or missing, obstacle in the aisle, person seen);
 * answers ``worldmodel/state`` with the whole state, or, with ``?since=N``, with the
@@ -28,7 +31,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections import Counter
+from collections import Counter, deque
 from typing import Any
 
 import numpy as np
@@ -41,6 +44,7 @@ from octodiff.common.change_messages import ChangeReports
 from octodiff.common.codec import DecodeError, decode
 from octodiff.common.confirmation import ConfirmationParams, Confirmer
 from octodiff.common.keys import WorldModelKeys
+from octodiff.common.messages import RobotPose
 from octodiff.common.scene_graph import SceneGraph
 from octodiff.common.worldmodel import Rejection, WorldModel
 from octodiff.common.worldmodel_messages import (
@@ -75,6 +79,8 @@ class WorldModelParams(BaseModel):
     move_tolerance: float = Field(0.02, ge=0.0)
     #: a pallet moved farther than this is out of its area (a notification)
     pallet_area: float = Field(0.2, ge=0.0)
+    #: a robot's poses this recent (sensor time) explain clusters as that robot
+    robot_trail_seconds: float = Field(10.0, ge=0.0)
 
     def association(self) -> AssociationParams:
         return AssociationParams(margin=self.margin, fit=self.fit)
@@ -174,6 +180,8 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         self.declare_publisher(self.notify_key)
         self.subscribe(f"{K.PREFIX}/{s.fleet}/{s.robots}/changes", ChangeReports,
                        self.on_changes)
+        self.poses: dict[str, deque[RobotPose]] = {}
+        self.subscribe(f"{K.PREFIX}/{s.fleet}/*/pose", RobotPose, self.on_pose, queue_size=256)
         self.queryable(wk.state, self.on_state)
         self.set_metric("revision", self.wm.revision)
 
@@ -181,10 +189,37 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         self.confirmer.params = new.confirmation()
         self.wm.move_tolerance = new.move_tolerance
 
+    def on_pose(self, msg: RobotPose, key: str) -> None:
+        trail = self.poses.setdefault(msg.robot, deque(maxlen=1024))
+        if trail and msg.stamp <= trail[-1].stamp:
+            return
+        trail.append(msg)
+        while trail and trail[0].stamp < msg.stamp - self.params.robot_trail_seconds:
+            trail.popleft()
+
+    def robot_boxes(self, source: str, stamp: float
+                    ) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """The other robots' recent boxes around ``stamp`` (sensor time)."""
+        out = {}
+        horizon = self.params.robot_trail_seconds
+        for name, trail in self.poses.items():
+            recent = [p.box() for p in trail if name != source
+                      and stamp - horizon <= p.stamp <= stamp + 1.0]
+            if recent:
+                out[name] = (np.array([b[0] for b in recent]), np.array([b[1] for b in recent]))
+        return out
+
     def index(self) -> WorldIndex:
         if self._index is None or self._index[0] != self.wm.revision:
             self._index = (self.wm.revision, WorldIndex.of(self.wm.graph))
         return self._index[1]
+
+    def _carry_index(self, before: SceneGraph, u: WorldModelUpdate) -> None:
+        """Patch the index over update ``u`` when it allows (a state or fill change), so
+        the next message does not rebuild it (~10 ms, at every revision)."""
+        if self._index is not None and self._index[0] == u.revision - 1:
+            idx = self._index[1].patched(before, self.wm.graph, u.nodes)
+            self._index = None if idx is None else (u.revision, idx)
 
     def on_changes(self, msg: ChangeReports, key: str) -> None:
         source = msg.source or K.parse_key(key).scope
@@ -195,7 +230,7 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         p = self.params
         reports = [r for r in msg.changes if r.confidence >= p.min_confidence]
         res = associate(reports, self.index(), source=source, stamp=msg.stamp,
-                        params=p.association())
+                        robots=self.robot_boxes(source, msg.stamp), params=p.association())
         confirmed = self.confirmer.observe(source, msg.stamp, res.events)
         self.log.debug("%s @%.3f: %d reports -> %s -> %d confirmed", source, msg.stamp,
                        len(reports), [f"{e.kind.value}:{e.object_id}" for e in res.events],
@@ -210,11 +245,13 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
                 notes += notifications_for(e, self.wm.graph, None, p.pallet_area)
                 self.rejected["person"] += 1
                 continue
+            before = self.wm.graph  # accept() writes a new graph, this one stays as it was
             u = self.wm.accept(e, stamp=now)
             if isinstance(u, Rejection):
                 self.rejected[u.reason] += 1
                 self.log.debug("rejected %s %s: %s", e.kind.value, e.object_id, u.detail)
                 continue
+            self._carry_index(before, u)
             if self.store is not None:
                 self.store.append(u)  # durable before anyone hears of it
             updates.append(u)

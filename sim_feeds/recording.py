@@ -348,7 +348,8 @@ def _check_layout(f: IO[bytes], size: int, path: Path, max_chunk_bytes: int) -> 
         end = pos + 9 + length
         if end > limit:
             raise RecordingFormatError(f"{path}: record 0x{opcode:02x} at byte {pos} claims "
-                                       f"{length} bytes, the file has {limit - pos - 9} left")
+                                       f"{length} bytes, the file has {limit - pos - 9} left "
+                                       "(truncated or corrupt)")
         if opcode == _OP_CHUNK:
             _check_chunk(f, path, pos + 9, end, max_chunk_bytes)
             chunks.add(pos)

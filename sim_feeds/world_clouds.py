@@ -96,7 +96,7 @@ def _in_range(points: F32, origin: F64, max_range: float | None) -> npt.NDArray[
     ok: npt.NDArray[np.bool_] = np.isfinite(points).all(axis=1)
     if max_range is not None:
         d = np.linalg.norm(points - origin.astype(np.float32), axis=1)
-        ok &= d <= max_range
+        ok = ok & np.less_equal(d, max_range)
     return ok
 
 

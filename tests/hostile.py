@@ -52,13 +52,15 @@ MAX_MESSAGE = 1200
 # --------------------------------------------------------------------------------------------
 
 
-def check_error(e: BaseException, *fragments: str) -> str:
-    """``e``'s message is non-empty, bounded, printable (no raw control bytes from the input)
-    and contains every fragment (case-insensitive); returns it."""
+def check_error(e: BaseException, *fragments: str, one_line: bool = True) -> str:
+    """``e``'s message is non-empty, bounded, printable (no raw control bytes from the input;
+    one line unless ``one_line=False``) and contains every fragment (case-insensitive);
+    returns it."""
     text = str(e)
     assert text.strip(), f"{type(e).__name__} without a message"
     assert len(text) <= MAX_MESSAGE, f"{len(text)}-char message: {text[:200]}..."
-    assert text.isprintable(), f"unprintable message: {text[:300]!r}"
+    shown = text if one_line else text.replace("\n", " ")
+    assert shown.isprintable(), f"unprintable message: {text[:300]!r}"
     for f in fragments:
         assert f.lower() in text.lower(), f"{f!r} not in {text!r}"
     return text

@@ -33,7 +33,7 @@ from octodiff.common.codec import (
     peek_schema,
 )
 from octodiff.common.frames import Transform
-from octodiff.common.messages import ColorImage, DepthImage, PointCloud, TFMessage
+from octodiff.common.messages import ColorImage, DepthImage, PointCloud, RobotPose, TFMessage
 
 K = Intrinsics.kinect_vga()
 RNG = np.random.default_rng(7)
@@ -74,6 +74,7 @@ def examples() -> dict[str, Message]:
             colors=RNG.integers(0, 255, (1000, 3), dtype=np.uint8),
             sensor_origin=(0.0, 0.1, 1.2)),
         TFMessage.SCHEMA: TFMessage(transforms=tfs, static=False),
+        RobotPose.SCHEMA: RobotPose(stamp=12.5, robot="r2", xyz=(1.0, -2.0, 0.0), yaw=0.5),
     }
 
 

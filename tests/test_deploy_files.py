@@ -5,30 +5,42 @@ compose file's services, commands, environment and build inputs."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import re
 import shlex
 import shutil
+import socket
 import subprocess
+import threading
+import time
+import uuid
 from pathlib import Path
 from typing import Any
 
-import click
+import numpy as np
 import pytest
+import typer
 import typer.main
 import yaml
 import zenoh
+from netutil import free_port
 
 from octodiff.cli.main import app
+from octodiff.common.keys import RobotKeys
 from octodiff.services.base import ServiceSettings, service_class, service_names
 from octodiff.services.runner import load_profile
+from octodiff.services.session import CallbackThreads, open_session, zenoh_config
 
+WATCHDOG_SECONDS = 120  # see conftest._watchdog
 REPO = Path(__file__).resolve().parents[1]
 DEPLOY = REPO / "deploy"
 UNITS = sorted((DEPLOY / "systemd").glob("*.service"))
 OCTODIFF_BIN = "/opt/octodiff/.venv/bin/octodiff"
 ETC = "/etc/octodiff/"  # deploy/profiles and deploy/zenoh are copied here (docs/deployment.md)
 OPT = "/opt/octodiff/"  # the checkout
+# the CLI's usage error (typer vendors its own click; BadParameter derives from it)
+UsageError: type[Exception] = typer.BadParameter.__bases__[0]
 #: environment variables read outside the settings models
 OTHER_ENV = {"OCTODIFF_LOG_LEVEL", "NUMBA_CACHE_DIR", "PYTHONUNBUFFERED"}
 
@@ -71,11 +83,10 @@ def profile_instances() -> list[str]:
 
 def cli_parse(args: list[str]) -> tuple[str, dict[str, Any]]:
     """Parse ``octodiff ARGS`` with the real CLI, without running it: the subcommand name and
-    its parsed parameters (``click.UsageError`` for an unknown command or option)."""
-    group = typer.main.get_command(app)
-    assert isinstance(group, click.Group)
+    its parsed parameters (:data:`UsageError` for an unknown command or option)."""
+    group: Any = typer.main.get_command(app)
     ctx = group.make_context("octodiff", list(args))
-    name, cmd, rest = group.resolve_command(ctx, [*ctx.protected_args, *ctx.args])
+    name, cmd, rest = group.resolve_command(ctx, list(args))  # the group takes no options
     assert name is not None and cmd is not None
     sub = cmd.make_context(name, rest, parent=ctx)
     return name, sub.params
@@ -108,9 +119,9 @@ def check_router_config(path: Path) -> None:
 
 def test_cli_parse_rejects_what_does_not_exist() -> None:
     # the checks below could fail: a wrong subcommand or option is caught
-    with pytest.raises(click.UsageError):
+    with pytest.raises(UsageError):
         cli_parse(["upp", "robot"])
-    with pytest.raises(click.UsageError):
+    with pytest.raises(UsageError):
         cli_parse(["up", "robot", "--thread"])
     with pytest.raises(FileNotFoundError):
         check_octodiff_command(["up", "no-such-profile"])
@@ -238,3 +249,143 @@ def test_compose_file() -> None:
         for src in srcs:
             assert (context / src).exists(), src
     assert any("install.sh" in ln for ln in dockerfile.splitlines() if ln.startswith("RUN "))
+
+
+# --------------------------------------------------------------------------------------------
+# robot-threads: the sensor streams stay off the router
+# --------------------------------------------------------------------------------------------
+
+
+class CountingProxy:
+    """A TCP relay 127.0.0.1:port -> 127.0.0.1:target counting the bytes it carries (both
+    directions), to see what a session sends its router."""
+
+    def __init__(self, target: int) -> None:
+        self.port = free_port()
+        self.target = target
+        self.bytes = 0
+        self._lock = threading.Lock()
+        self._srv = socket.create_server(("127.0.0.1", self.port))
+        self._socks: list[socket.socket] = [self._srv]
+        self._threads = [threading.Thread(target=self._accept, daemon=True)]
+        self._threads[0].start()
+
+    def _accept(self) -> None:
+        while True:
+            try:
+                a, _ = self._srv.accept()
+                b = socket.create_connection(("127.0.0.1", self.target))
+            except OSError:
+                return
+            self._socks += [a, b]
+            for src, dst in ((a, b), (b, a)):
+                t = threading.Thread(target=self._pump, args=(src, dst), daemon=True)
+                t.start()
+                self._threads.append(t)
+
+    def _pump(self, src: socket.socket, dst: socket.socket) -> None:
+        try:
+            while data := src.recv(1 << 16):
+                with self._lock:
+                    self.bytes += len(data)
+                dst.sendall(data)
+        except OSError:
+            pass
+
+    def take(self) -> int:
+        with self._lock:
+            n, self.bytes = self.bytes, 0
+        return n
+
+    def close(self) -> None:
+        for s in self._socks:
+            with contextlib.suppress(OSError):
+                s.shutdown(socket.SHUT_RDWR)
+            s.close()
+        for t in self._threads:
+            t.join(2)
+
+
+def test_robot_threads_profile_keeps_sensor_streams_off_the_router() -> None:
+    """The profile's own session settings (peer, listening for the camera driver, connected to
+    the router through a byte-counting relay): a camera frame from the driver and the
+    ingest -> mapper scan reach their local subscribers and put nothing on the router link,
+    until something behind the router subscribes. Shared memory is off in this test: between
+    processes of one host Zenoh would otherwise move large samples outside the TCP link."""
+    prof = load_profile("robot-threads")
+    assert prof.threads and prof.common["zenoh_mode"] == "peer"
+    no_shm = {"transport/shared_memory/enabled": False}
+    router_port, camera_port = free_port(), free_port()
+    fleet = "t" + uuid.uuid4().hex[:10]
+    rk = RobotKeys(fleet, "r1")
+    cb = CallbackThreads()
+    got: dict[str, int] = {"camera": 0, "scan": 0, "remote": 0}
+    lock = threading.Lock()
+
+    def count(what: str) -> Any:
+        def on_sample(sample: zenoh.Sample) -> None:
+            with lock:
+                got[what] += 1
+        return on_sample
+
+    router = zenoh.open(zenoh_config(DEPLOY / "zenoh" / "router.json5",
+                                     listen=[f"tcp/127.0.0.1:{router_port}"],
+                                     overrides=no_shm))
+    relay = CountingProxy(router_port)
+    common = {k: v for k, v in prof.common.items() if k in ServiceSettings.model_fields}
+    common.update(fleet=fleet, connect=[f"tcp/127.0.0.1:{relay.port}"],
+                  listen=[f"tcp/127.0.0.1:{camera_port}"],
+                  zenoh_overrides={**common["zenoh_overrides"], **no_shm})
+    robot = open_session(ServiceSettings(**common))
+    driver = zenoh.open(zenoh_config(mode="client", connect=[f"tcp/127.0.0.1:{camera_port}"],
+                                     overrides=no_shm))
+    frame = np.random.default_rng(5).integers(0, 255, 600_000, dtype=np.uint8).tobytes()
+    block = zenoh.CongestionControl.BLOCK
+    entities: list[Any] = []
+    try:
+        entities += [cb.declare(robot.declare_subscriber, rk.depth, count("camera")),
+                     cb.declare(robot.declare_subscriber, rk.scan_depth, count("scan"))]
+        camera = driver.declare_publisher(rk.depth, congestion_control=block)
+        scan = robot.declare_publisher(rk.scan_depth, congestion_control=block)
+        entities += [camera, scan]
+
+        def burst(n: int) -> None:
+            for _ in range(n):
+                camera.put(frame)
+                scan.put(frame)
+
+        time.sleep(1.0)  # declarations settle
+        relay.take()
+        burst(10)
+        wait_until(lambda: got["camera"] == 10 and got["scan"] == 10)
+        time.sleep(0.3)
+        local_only = relay.take()
+        server = zenoh.open(zenoh_config(mode="client", connect=[
+            f"tcp/127.0.0.1:{router_port}"], overrides=no_shm))
+        try:
+            remote = cb.declare(server.declare_subscriber, rk.scan_depth, count("remote"))
+            time.sleep(1.0)
+            relay.take()
+            burst(10)
+            wait_until(lambda: got["remote"] == 10)
+            pulled = relay.take()
+            remote.undeclare()
+        finally:
+            server.close()
+    finally:
+        for e in reversed(entities):
+            e.undeclare()
+        driver.close()
+        robot.close()
+        router.close()
+        relay.close()
+        cb.join(5)
+    assert local_only < 100_000, local_only  # control traffic only
+    assert 10 * len(frame) <= pulled < 12 * len(frame), pulled  # scan/depth, not the camera
+
+
+def wait_until(pred: Any, timeout: float = 20.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not pred():
+        assert time.monotonic() < deadline, "condition not met in time"
+        time.sleep(0.02)

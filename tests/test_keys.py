@@ -189,7 +189,8 @@ def test_topic_messages_are_registered_or_planned() -> None:
     sensor = {t.name: t.message for t in K.TOPICS if t.message in registered}
     assert sensor == {"camera/depth": "octodiff.DepthImage", "camera/color":
                       "octodiff.ColorImage", "cloud": "octodiff.PointCloud",
-                      "tf": "octodiff.TFMessage", "status": "octodiff.ServiceStatus",
+                      "tf": "octodiff.TFMessage", "pose": "octodiff.RobotPose",
+                      "status": "octodiff.ServiceStatus",
                       "params": "octodiff.ParamUpdate", "scan/depth": "octodiff.PosedDepth",
                       "scan/cloud": "octodiff.PointCloud", "map/delta": "octodiff.MapDelta",
                       "map/full": "octodiff.MapSnapshot", "cells": "octodiff.InconsistentCells",

@@ -184,12 +184,25 @@ def test_snapshot_settings_are_checked(tmp_path: Path) -> None:
         MapperSettings(robot="r1", snapshot_file=tmp_path / "map.ot", snapshot_period=-1)
 
 
+def kill_during_write(proc: subprocess.Popen[bytes], folder: Path, timeout: float) -> bool:
+    """SIGKILL ``proc`` the moment a snapshot temp file exists in ``folder`` (a write is
+    under way: the temp file lives from its open to its rename); False if none showed."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if any(n.startswith(".r1.ot.tmp-") for n in os.listdir(folder)):
+            proc.send_signal(signal.SIGKILL)
+            return True
+        time.sleep(0.0005)
+    return False
+
+
 def test_sigkill_mid_run_leaves_old_or_new_snapshot(hub: tuple[zenoh.Session, str],
                                                     common: dict[str, Any], tmp_path: Path,
                                                     scans: list[PosedDepth]) -> None:
     """The mapper runs as its own process, snapshotting back to back (period 10 ms) while
-    scans arrive, and is SIGKILLed at random moments: each time the file is a whole snapshot
-    (the previous or a newer one), and the next run starts from it."""
+    scans arrive, and is SIGKILLed: first in the middle of a snapshot write, then at a random
+    moment. Each time the file is a whole snapshot (the previous or a newer one), and the
+    next run starts from it (and removes the torn temp file)."""
     s, ep = hub
     rk = RobotKeys(common["fleet"], "r1")
     snap = tmp_path / "r1.ot"
@@ -199,27 +212,29 @@ def test_sigkill_mid_run_leaves_old_or_new_snapshot(hub: tuple[zenoh.Session, st
             "--no-multicast", "--set", f"snapshot_file={snap}", "--set",
             "snapshot_period=0.01", "--set", "resolution=0.02", "--log-level", "WARNING"]
     last_scans = 0
-    torn_writes = 0  # kills that hit a write (its temp file is left behind)
-    for round_ in range(4):
-        proc = subprocess.Popen(argv, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    for round_ in range(2):
+        proc = subprocess.Popen(argv)
         try:
             wait_for(lambda: alive(s, rk), 60)
             start = full_map(s, rk)
             assert start.scans == last_scans, round_  # started from the last snapshot
+            assert not list(tmp_path.glob(".r1.ot.tmp-*"))  # the torn temp file: removed
             feed(s, rk, scans)
             wait_for(lambda n=last_scans: snap.exists() and read_snapshot(snap)[1] > n)
-            time.sleep(float(rng.uniform(0.0, 0.3)))
-            feed(s, rk, scans[:3])  # still changing while it dies
-            time.sleep(float(rng.uniform(0.0, 0.05)))
+            before = read_snapshot(snap)[1]
+            feed(s, rk, scans[:4])  # still changing while it dies
+            if round_ == 0:
+                assert kill_during_write(proc, tmp_path, 20), "no snapshot write seen"
+            else:
+                time.sleep(float(rng.uniform(0.0, 0.1)))
         finally:
             proc.send_signal(signal.SIGKILL)
             proc.wait(10)
         assert proc.returncode == -signal.SIGKILL
-        torn_writes += len(list(tmp_path.glob(".r1.ot.tmp-*")))
         m, n, _ = read_snapshot(snap)  # raises if the file were torn
-        assert last_scans < n <= last_scans + len(scans) + 3, (round_, n)
+        assert before <= n <= last_scans + len(scans) + 4, (round_, before, n)
         assert len(m.leaves()) > 1000
+        if round_ == 0:  # killed mid-write: its temp file stayed, the snapshot did not change
+            assert list(tmp_path.glob(".r1.ot.tmp-*")) or n > before, round_
         wait_for(lambda: not alive(s, rk))
         last_scans = n
-    # how often a kill hit a write is luck; reported for whoever reads the log
-    print(f"kills during a snapshot write: {torn_writes} of 4")

@@ -20,7 +20,7 @@ from octodiff.common.codec import ZENOH_ENCODING, decode, encode
 from octodiff.common.keys import RobotKeys
 from octodiff.common.map_delta import MapReplica, make_delta
 from octodiff.common.map_messages import MapDelta, MapSnapshot, PosedDepth
-from octodiff.common.messages import DepthImage, TFMessage
+from octodiff.common.messages import DepthImage, RobotPose, TFMessage
 from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.octomap_io import read_octomap
 from octodiff.services.base import ServiceThread
@@ -111,6 +111,7 @@ def test_ingest_poses_frames_and_skips_unknown(hub: tuple[zenoh.Session, str],
     scene = lab_rack(0)
     traj, fs = frames(3, scene)
     q, sub = collect(s, rk.scan_depth)
+    qp, subp = collect(s, rk.pose)
     # frames here are seconds apart (a sparse sweep): keep the whole run of TF history
     svc = IngestService(IngestSettings(**common, pending_timeout=0.3, tf_cache=200.0))
     with ServiceThread(svc):
@@ -122,7 +123,15 @@ def test_ingest_poses_frames_and_skips_unknown(hub: tuple[zenoh.Session, str],
                                           intrinsics=QVGA)), encoding=ENC)
         wait_for(lambda: svc.status().metrics.get("skipped_no_pose") == 1.0, 5)
         assert q.empty()
+        # the robot's base pose for the planner, rate-capped (frames are > 0.5 s apart)
+        poses = [decode(qp.get(timeout=5), RobotPose) for _ in fs]
     sub.undeclare()
+    subp.undeclare()
+    base = next(t for t in traj.static_transforms() if (t.parent, t.child) == ("world", "base"))
+    for p in poses:
+        assert p.robot == "r1" and p.size == (0.9, 0.6, 1.2)
+        np.testing.assert_allclose(p.xyz, base.translation, atol=1e-9)
+    assert [p.stamp for p in poses] == sorted({p.stamp for p in poses})
     for f, pd in zip(fs, got, strict=True):
         assert pd.stamp == f.stamp
         np.testing.assert_allclose(pd.pose, f.true_pose, atol=1e-9)

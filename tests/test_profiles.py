@@ -14,6 +14,8 @@ from octodiff.services.runner import PROFILES_DIR, load_profile
 EXPECTED = {
     "laptop": ["ingest", "mapper", "comparator", "clusterer", "worldmodel", "viz"],
     "robot": ["ingest", "mapper", "comparator", "clusterer"],
+    "robot-threads": ["ingest", "mapper", "comparator", "clusterer"],
+    "planner": ["worldmodel"],
     "server": ["worldmodel", "viz"],
 }
 

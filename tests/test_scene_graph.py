@@ -7,6 +7,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from octodiff.common.scene_graph import (
     BoundingVolume,
@@ -151,3 +153,60 @@ def test_bounding_volume_measures() -> None:
     assert bv.area() == pytest.approx(0.24) and bv.volume() == pytest.approx(0.048)
     assert bv.size() == pytest.approx((0.6, 0.4, 0.2))
     assert bv.corners().shape == (8, 3)
+
+
+# ---- hostile documents -------------------------------------------------------------------
+
+_json = st.recursive(
+    st.none() | st.booleans() | st.integers(-2**70, 2**70)
+    | st.floats(allow_nan=True, allow_infinity=True) | st.text(max_size=300),
+    lambda kids: st.lists(kids, max_size=6) | st.dictionaries(
+        st.sampled_from(["id", "name", "parent", "children", "origin", "boundingVolume",
+                         "xyz", "rpy", "polyline", "height", "nodes", "revision", "frame",
+                         "state", "properties", "x"]), kids, max_size=6),
+    max_leaves=40)
+_node = st.fixed_dictionaries(
+    {"id": st.text(max_size=5) | st.integers(), "name": st.text(max_size=5)},
+    optional={"parent": st.none() | st.text(max_size=3), "children": _json,
+              "origin": _json, "boundingVolume": _json, "properties": _json, "state": _json})
+
+
+@settings(max_examples=120, deadline=None, derandomize=True)
+@given(st.one_of(_json, st.fixed_dictionaries({"nodes": st.lists(_node, max_size=8)},
+                                              optional={"revision": _json, "frame": _json})))
+def test_any_document_is_a_graph_or_a_scene_graph_error(doc: object) -> None:
+    try:
+        g, rev = SceneGraph.from_doc(doc)
+    except SceneGraphError as e:
+        assert str(e)  # says what was wrong
+        return
+    # what was accepted is a consistent tree that round-trips
+    assert isinstance(rev, int) and rev >= 0
+    g2, _ = SceneGraph.from_json(g.to_json())
+    assert list(g2) == list(g)
+    for n in g:
+        assert all(g[c].parent == n.id for c in n.children)
+
+
+@settings(max_examples=100, deadline=None, derandomize=True)
+@given(st.binary(max_size=400))
+def test_random_bytes_are_refused_cleanly(data: bytes) -> None:
+    try:
+        SceneGraph.from_json(data)
+    except SceneGraphError:
+        pass
+
+
+def test_huge_and_absurd_values_are_refused() -> None:
+    for doc, needle in (
+        ({"nodes": [{"id": "a" * 10_000, "name": "x"}]}, "id"),
+        ({"nodes": [{"id": "a", "name": "x", "boundingVolume": {
+            "polyline": [[0, 0], [1, 0], [1, 1]] * 1000, "height": 1}}]}, "polyline"),
+        ({"nodes": [{"id": "a", "name": "x", "origin": {"xyz": [float("nan"), 0, 0]}}]},
+         "xyz"),
+        ({"nodes": [{"id": "a", "name": "x", "properties": {"k": "v" * 1000}}]}, "256"),
+    ):
+        with pytest.raises(SceneGraphError, match=needle):
+            SceneGraph.from_doc(doc)
+    with pytest.raises(SceneGraphError, match="not a JSON document"):
+        SceneGraph.from_json("[" * 100_000)

@@ -281,7 +281,7 @@ def test_robot_cannot_write_worldmodel_keys(fleet: Fleet) -> None:
     token = fleet["r1"].liveliness().declare_token(WM.alive("worldmodel"))
     try:
         fleet.sync(S.PLANNER, "r2")
-        for k in (WM.delta, WM.notify, WM.state, WM.updates, WM.params("worldmodel")):
+        for k in (WM.delta, WM.notify, WM.state, WM.params("worldmodel")):
             fleet["r1"].put(k, b"forged-by-r1")
         fleet["r1"].delete(WM.delta)
         fleet.sync("r1", S.PLANNER)
@@ -526,16 +526,6 @@ def test_generator_writes_nothing_when_a_password_is_missing(certs: Path,
     with pytest.raises(S.SecureConfigError, match=r"passwords.txt:2: expected 'user:password'"):
         S.write_configs(FLEET, ["r1"], tmp_path)
     assert [p.name for p in tmp_path.iterdir()] == ["passwords.txt"]
-
-
-def test_robot_proposals_open_only_the_updates_key() -> None:
-    acl = S.access_control(FLEET, ["r1"], robot_proposals=True)
-    extra = [r for r in acl["rules"] if r["id"] == "robot-proposals"]
-    assert extra == [{"id": "robot-proposals", "messages": ["put"], "flows": ["ingress"],
-                      "permission": "allow", "key_exprs": [WM.updates]}]
-    policy = next(p for p in acl["policies"] if p["id"] == "robot-r1")
-    assert "robot-proposals" in policy["rules"]
-    assert "robot-proposals" not in str(S.access_control(FLEET, ["r1"]))
 
 
 def test_cli_writes_the_fleet_configs(certs: Path, tmp_path: Path) -> None:

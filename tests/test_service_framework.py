@@ -432,7 +432,7 @@ def test_robot_scoped_service_needs_a_robot() -> None:
         RobotOnly(ServiceSettings.load(None))
     r = RobotOnly(ServiceSettings.load(None, robot="r1", fleet="f"))
     assert r.keys.alive("x") == "octodiff/f/r1/alive/x" and r.robot_keys.tf == "octodiff/f/r1/tf"
-    assert r.worldmodel_keys.updates == "octodiff/f/worldmodel/updates"
+    assert r.worldmodel_keys.delta == "octodiff/f/worldmodel/delta"
     with pytest.raises(RuntimeError, match="worldmodel scope"):
         _ = EchoService(EchoSettings.load(None, robot="worldmodel")).robot_keys
 

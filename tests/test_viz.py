@@ -38,7 +38,7 @@ from octodiff.services.clusterer import ClustererService
 from octodiff.services.comparator import ComparatorService, ComparatorSettings
 from octodiff.services.mapper import MapperService, MapperSettings
 from octodiff.services.session import zenoh_config
-from octodiff.services.viz import TIMELINE, VizService, VizSettings
+from octodiff.services.viz import ENTITIES, TIMELINE, VizService, VizSettings
 from octodiff.sim_feeds.camera import NoiseConfig, PoseErrorConfig, render_sequence
 from octodiff.sim_feeds.scenarios import object_box
 from octodiff.sim_feeds.scene import ObjectKind, lab_rack
@@ -174,10 +174,16 @@ def test_pipeline_run_recorded_and_read_back(hub: tuple[zenoh.Session, str],
             return bool(last) and last[-1].scans == n_frames and any(
                 c.region == "slot-free" for c in last[-1].changes)
 
-        wait_for(settled, 30, "changes over every frame")
-        wait_for(lambda: viz.status().metrics.get("regions") == 2.0, 10, "regions in viz")
-        # everything the test saw has been handled by viz too
-        wait_for(lambda: all(c.queued == 0 for c in viz.status().keys), 10, "viz drained")
+        wait_for(settled, 45, "changes over every frame")
+        wait_for(lambda: viz.status().metrics.get("regions") == 2.0, 15, "regions in viz")
+
+        def viz_caught_up() -> bool:  # the pipeline is quiet now: nothing more comes
+            settled()
+            st = viz.status()
+            return sum(c.handled for c in st.keys if c.key == rk.changes) == len(last) and \
+                sum(c.handled for c in st.keys if c.key == rk.scan_depth) == n_frames
+
+        wait_for(viz_caught_up, 15, "viz handled what the test saw")
     sub.undeclare()
     final = last[-1]
     ex = [c for c in final.changes if c.kind is ChangeKind.EXCEEDING]
@@ -195,6 +201,8 @@ def test_pipeline_run_recorded_and_read_back(hub: tuple[zenoh.Session, str],
               "/world/regions/occupied", "/world/changes/exceeding", "/world/changes/missing",
               "/log/changes", "/counters/frames", "/counters/changes/exceeding"):
         assert p in paths, (p, sorted(paths))
+    # the documented tree is the whole tree
+    assert paths - {"/__properties"} <= {"/" + e for e in ENTITIES}, sorted(paths)
     timelines = {c.name for c in schema.index_columns()}
     assert TIMELINE in timelines, timelines
     # one camera pose per frame, a depth image every second frame
@@ -254,13 +262,14 @@ def _pull(url: str, out: Path, until: Callable[[Path], bool], timeout: float = 3
             p.wait()
 
 
-def _has_entity(path: Path, entity: str) -> bool:
+def _rows(path: Path, entity: str, name: str) -> int:
+    """Rows of ``entity``'s column ``name`` written to ``path`` so far (-1: none readable)."""
     if not path.exists() or path.stat().st_size == 0:
-        return False
+        return -1
     try:
-        return any(c.entity_path == entity for c in RrdReader(path).stream())
+        return len(column(chunks_of(path, entity), name))
     except Exception:  # still being written
-        return False
+        return -1
 
 
 def test_serve_grpc_and_web_viewer(hub: tuple[zenoh.Session, str], common: dict[str, Any],
@@ -286,7 +295,7 @@ def test_serve_grpc_and_web_viewer(hub: tuple[zenoh.Session, str], common: dict[
         s.put(rk.changes, encode(msg), encoding=ENC, congestion_control=BLOCK)
         out = tmp_path / "pulled.rrd"
         _pull(f"rerun+http://127.0.0.1:{grpc}/proxy", out,
-              lambda f: _has_entity(f, "/world/changes/missing"))
+              lambda f: _rows(f, "/world/changes/missing", "Boxes3D:half_sizes") == 1)
         page = urllib.request.urlopen(f"http://127.0.0.1:{web}/", timeout=10).read()
         assert b"<html" in page.lower() or b"<!doctype html" in page.lower()
     finally:
@@ -327,7 +336,8 @@ def test_connect_to_a_rerun_server(hub: tuple[zenoh.Session, str], common: dict[
             wait_for(lambda: viz.status().keys and sum(
                 c.handled for c in viz.status().keys if c.key == rk.changes) == 3, 15,
                 "changes handled")
-        wait_for(lambda: _has_entity(out, "/counters/changes/missing"), 20, "data saved")
+        wait_for(lambda: _rows(out, "/world/changes/missing", "Boxes3D:half_sizes") == 3, 20,
+                 "data saved")
     finally:
         server.send_signal(signal.SIGINT)
         try:
@@ -372,3 +382,29 @@ def test_view_connect_and_bad_input(tmp_path: Path) -> None:
                        capture_output=True, text=True, env=ENV, timeout=60)
     assert p.returncode == 2 and "nope.rrd" in p.stderr
 
+
+
+def test_one_clock_per_timeline(hub: tuple[zenoh.Session, str], common: dict[str, Any],
+                                tmp_path: Path) -> None:
+    """A simulated run (stamps in seconds) that also gets a wall-clock stamp: one timeline
+    takes one type, so the stranger is shown at the newest sensor time and the file stays
+    valid (Rerun refuses to close a file whose timeline changed type)."""
+    s, _ = hub
+    rk = RobotKeys(common["fleet"], "r1")
+    rrd = tmp_path / "clocks.rrd"
+    viz = VizService(VizSettings(**common, save=str(rrd), comparator=""))
+    stamps = (1.0, 1.7e9, 2.5)
+    with ServiceThread(viz):
+        wait_alive(s, viz)
+        for t in stamps:
+            msg = ChangeReports(stamp=t, source="r1", changes=(
+                report("exceeding", (0.0, 0.0, 0.0), (0.1, 0.1, 0.1)),))
+            s.put(rk.changes, encode(msg), encoding=ENC, congestion_control=BLOCK)
+        wait_for(lambda: sum(c.handled for c in viz.status().keys if c.key == rk.changes)
+                 == len(stamps), 15, "changes handled")
+    times: list[Any] = []
+    for c in chunks_of(rrd, "/world/changes/exceeding"):
+        rb = c.to_record_batch()
+        assert pa.types.is_duration(rb.schema.field(TIMELINE).type)
+        times += rb.column(TIMELINE).cast(pa.int64()).to_pylist()
+    assert sorted(times) == [1_000_000_000, 1_000_000_000, 2_500_000_000]

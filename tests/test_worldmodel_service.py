@@ -95,8 +95,9 @@ def fleet() -> str:
 
 
 @pytest.fixture
-def planner(tmp_path: Path, fleet: str) -> Iterator[tuple[zenoh.Session, str]]:
-    """An in-process worldmodel service on its own peer session; yields (client, endpoint)."""
+def planner_service(tmp_path: Path, fleet: str) -> Iterator[tuple[zenoh.Session, str,
+                                                                  WorldModelService]]:
+    """An in-process worldmodel service; yields (client session, endpoint, service)."""
     ep = f"tcp/127.0.0.1:{free_port()}"
     wm_file = tmp_path / "wm.json"
     G.save(wm_file)
@@ -107,7 +108,14 @@ def planner(tmp_path: Path, fleet: str) -> Iterator[tuple[zenoh.Session, str]]:
             params={"min_observations": 2, "min_seconds": 0.0}), session=ss)
         with ServiceThread(svc), peer(ep) as cs:
             wait_for(lambda: isinstance(get_state(cs, fleet), WorldModelState), 5, "state")
-            yield cs, ep
+            yield cs, ep, svc
+
+
+@pytest.fixture
+def planner(planner_service: tuple[zenoh.Session, str, WorldModelService]
+            ) -> tuple[zenoh.Session, str]:
+    """An in-process worldmodel service on its own peer session; (client, endpoint)."""
+    return planner_service[0], planner_service[1]
 
 
 def test_gap_is_repaired_with_since_not_a_full_reload(planner: tuple[zenoh.Session, str],
@@ -295,3 +303,55 @@ def test_planner_killed_mid_stream_loses_no_acknowledged_update(tmp_path: Path,
                     proc.wait(5)
     err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
     assert "Traceback" not in err, err
+
+
+def test_another_robot_is_not_an_obstacle(planner: tuple[zenoh.Session, str],
+                                          fleet: str) -> None:
+    from octodiff.common.messages import RobotPose
+
+    cs, _ = planner
+    alo, ahi = G.world_box("aisle-south")  # type: ignore[misc]
+    c = (alo + ahi) / 2
+    pose = RobotPose(stamp=10.0, robot="r2", xyz=(float(c[0]), float(c[1]), 0.0), yaw=0.3)
+    cs.put(RobotKeys(fleet, "r2").pose, encode(pose), encoding=ENC)
+    lo, hi = pose.box()
+    body = ChangeReport(kind=ChangeKind.EXCEEDING, center=tuple((lo + hi) / 2),
+                        volume=0.3, bbox_min=tuple(lo + 0.05), bbox_max=tuple(hi - 0.05),
+                        cells=100, confidence=0.9)
+    r1 = Robot(cs, fleet, "r1")
+    for _ in range(4):
+        r1.cycle([body])
+    time.sleep(0.5)
+    assert get_state(cs, fleet).revision == 0  # r2's body, not a change
+    # the same blob somewhere r2 has not been is an obstacle
+    far = [3.0, 0.0, 0.0]  # further along the aisle
+    ghost = body.model_copy(update={
+        "center": tuple(np.asarray(body.center) + far),
+        "bbox_min": tuple(np.asarray(body.bbox_min) + far),
+        "bbox_max": tuple(np.asarray(body.bbox_max) + far)})
+    for _ in range(3):
+        r1.cycle([ghost])
+    wait_for(lambda: get_state(cs, fleet).revision == 1, 5, "an obstacle")
+    st = get_state(cs, fleet)
+    assert [n.name for n in st.nodes if n.revision == 1] == ["obstacle"]
+
+
+def test_hostile_reports_are_counted_and_change_nothing(
+        planner_service: tuple[zenoh.Session, str, WorldModelService], fleet: str) -> None:
+    cs, _, svc = planner_service
+    key = RobotKeys(fleet, "r1").changes
+    good = ChangeReports.of([missing_report(BOXES[0])], stamp=50.0, source="r1")
+    raw = encode(good)
+    bad = [b"", b"\x00" * 64, raw[: len(raw) // 2], raw.replace(b"ChangeReports", b"ChangeReportz"),
+           encode(WorldModelState(revision=99))]  # a valid message of the wrong type
+    for data in bad:
+        cs.put(key, data, encoding=ENC)
+    wait_for(lambda: sum(k.decode_errors for k in svc.status().keys) >= len(bad), 5,
+             "every bad message counted")
+    st = get_state(cs, fleet)
+    assert st.revision == 0 and st.nodes == tuple(G)
+    # the service goes on: good reports still make updates
+    r1 = Robot(cs, fleet, "r1", t0=60.0)
+    r1.cycle([missing_report(BOXES[0])])
+    r1.cycle([missing_report(BOXES[0])])
+    wait_for(lambda: get_state(cs, fleet).revision == 1, 5, "an update after the garbage")

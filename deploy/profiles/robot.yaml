@@ -9,8 +9,12 @@
 # overrides it without editing this file; `regions_file: ...` instead selects mode 2.
 #
 # Bandwidth: camera/depth and scan/depth are ~18 MB/s each at 30 fps VGA (docs/performance.md).
-# As separate client processes they travel via the router; `octodiff up robot --threads` runs
-# the four services on one session (in-process delivery between them).
+# As separate client processes they travel via the router (to it and back). With
+# `octodiff up robot --threads` the four services share one client session: scan/depth,
+# map/delta and cells then stay in-process (Zenoh sends the router only what something
+# behind it subscribes to), but the camera driver, a separate process, still reaches ingest
+# through the router: robot-threads.yaml lets it connect to the robot's session directly
+# (docs/deployment.md).
 description: per-robot pipeline, client of the site router
 fleet: site1
 robot: r1
