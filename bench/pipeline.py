@@ -3,7 +3,7 @@ ingest -> mapper (fast mode) -> comparator -> clusterer -> worldmodel, in one pr
 Zenoh peer session (like ``octodiff demo``).
 
     .venv/bin/python bench/pipeline.py [--seconds 3] [--fps 30] [--qvga] [--resolution 0.05]
-        [--delta-period 0.03] [--period 0.03] [--repeats 1]
+        [--delta-period 0.05] [--period 0.05] [--repeats 1]
 
 1. Two rack scenes (``rack_scenarios``: the base scene and one with a box taken away and one
    added). The *model* map: the base scene's sweep integrated directly (``model.bt``).
@@ -331,9 +331,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fps", type=float, default=30.0)
     ap.add_argument("--qvga", action="store_true", help="320x240 instead of 640x480")
     ap.add_argument("--resolution", type=float, default=0.05, help="map cell size, m")
-    ap.add_argument("--delta-period", type=float, default=0.03,
+    ap.add_argument("--delta-period", type=float, default=0.05,
                     help="mapper: shortest interval between two map deltas, s")
-    ap.add_argument("--period", type=float, default=0.03,
+    ap.add_argument("--period", type=float, default=0.05,
                     help="comparator: shortest interval between two comparisons, s")
     ap.add_argument("--repeats", type=int, default=1, help="runs (medians over them)")
     ap.add_argument("--timeout", type=float, default=30.0,

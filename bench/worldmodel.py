@@ -2,7 +2,8 @@
 update takes from one robot's report to every other robot's replica, with N simulated robots.
 
     .venv/bin/python bench/worldmodel.py [--robots 10,100] [--seconds 20] [--rate 2]
-        [--change-period 20] [--procs 2] [--repeats 1] [--quick] [--markdown | --json]
+        [--change-period 20] [--procs 2] [--replicas K] [--repeats 1] [--quick]
+        [--profile FILE] [--markdown | --json]
 
 The setup is what a site deployment runs (``deploy/profiles/server.yaml``, ``robot.yaml``),
 on loopback: a **site router** (a router-mode Zenoh session of this process on a free
@@ -10,9 +11,12 @@ on loopback: a **site router** (a router-mode Zenoh session of this process on a
 the router, with its SQLite store in a temp dir: WAL, ``synchronous=FULL``, the sample
 supermarket World Model of 182 nodes), and N **robots**, each its own client session of the
 router with a ``WorldModelReplica`` on it. The robots live in ``--procs`` processes (N client
-sessions in one process are light: 100 open in 0.3 s and 45 MB; what costs is every
-replica decoding and applying every delta, which real robots do on their own CPUs and the
-simulation does on this machine's cores).
+sessions in one process are light: 100 open in 0.3 s and 45 MB; 100 peer sessions mesh and
+do not open. What costs is every replica decoding and applying every delta, which real
+robots do on their own CPUs and the simulation does on this machine's cores, one replica
+after another per process). ``--replicas K`` keeps a replica on K robots only; the others
+still get every delta from the router but into a Rust channel, counted at the end: the
+planner's load and the router's fan-out stay, the simulation's serial replica work goes.
 
 Every robot publishes ``ChangeReports`` at ``--rate`` Hz on ``octodiff/<fleet>/<robot>/changes``
 (phases spread evenly, stamps increasing). Most cycles are nothing new: none, one or a few
@@ -36,12 +40,14 @@ Measured (one clock, ``CLOCK_MONOTONIC``, shared by every process of the machine
 * **delivery**: (update, replica) pairs applied from the delta, repaired by a ``since``
   query, or never; replicas at the final revision.
 
-``--markdown`` prints the tables for docs/performance.md, ``--json`` one JSON line per run.
+``--markdown`` prints the tables for docs/performance.md, ``--json`` one JSON line per run;
+``--profile FILE`` cProfiles the planner's handler (``python -m pstats FILE``).
 """
 
 from __future__ import annotations
 
 import argparse
+import cProfile
 import json
 import math
 import multiprocessing as mp
@@ -61,6 +67,7 @@ import numpy as np
 SENSOR_EPOCH = 1_000_000.0  # sensor time of the first cycle, s
 PHASE_QUANTUM = 1.0 / 1024  # phases on a binary grid: stamp differences are exact
 BACKGROUND_SIZE = (0.04, 0.04, 0.10)  # a rack upright's surface seen as exceeding, m
+CELL = 0.05  # map resolution the reports' cell counts assume, m
 STEP_TIMEOUT = 60.0  # any one coordination step of a child process
 
 
@@ -149,7 +156,7 @@ class Reports:
         self.sc = sc
         g = sample_world_model()
         self.graph = g
-        self.boxes = sorted(n.id for n in g.of_name("box"))
+        self.boxes = _sample_boxes()
         self.episodes = episodes(sc, self.boxes)
         by: dict[tuple[int, int], Episode] = {}
         for e in self.episodes:
@@ -189,7 +196,8 @@ class Reports:
         def report(kind: ChangeKind, lo: np.ndarray, hi: np.ndarray) -> ChangeReport:
             return ChangeReport(kind=kind, center=tuple((lo + hi) / 2),
                                 volume=float(np.prod(hi - lo)), bbox_min=tuple(lo),
-                                bbox_max=tuple(hi), cells=max(1, int(np.prod(hi - lo) / 1.25e-4)),
+                                bbox_max=tuple(hi),
+                                cells=max(1, round(float(np.prod(hi - lo)) / CELL ** 3)),
                                 confidence=0.9)
 
         reps = [report(ChangeKind.EXCEEDING, lo, hi) for lo, hi in self.background(i, k)]
@@ -214,8 +222,10 @@ def _client(ep: str) -> Any:
     return zenoh.open(zenoh_config(mode="client", connect=[ep], multicast_scouting=False))
 
 
-def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str) -> None:
-    """The planner: WorldModelService with a store, timed per message; driven over ``conn``."""
+def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str,
+                  profile: str | None) -> None:
+    """The planner: WorldModelService with a store, timed per message (and profiled into
+    ``profile`` if given); driven over ``conn``."""
     from octodiff.services.base import ServiceThread
     from octodiff.services.worldmodel import WorldModelService, WorldModelSettings
     from octodiff.sim_feeds.world_model import sample_world_model
@@ -228,16 +238,23 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str) -> None:
             self.handler_wall: list[float] = []
             self.handler_cpu: list[float] = []
             self.made: list[tuple[int, str, float, float, float]] = []
+            self.profiler = cProfile.Profile() if profile else None
+            self.append_wall: list[float] = []
             super().setup()
+            if self.store is not None:  # time the durable write (its fsync) of each update
+                append = self.store.append
+
+                def timed_append(u: Any) -> None:
+                    t = time.monotonic()
+                    append(u)
+                    self.append_wall.append(time.monotonic() - t)
+
+                self.store.append = timed_append  # type: ignore[method-assign]
 
         def on_changes(self, msg: Any, key: str) -> None:
             t0, c0, rev0 = time.monotonic(), time.thread_time(), self.wm.revision
-            if os.environ.get("WMB_PROFILE"):
-                import cProfile
-                if not hasattr(self, "_prof"):
-                    self._prof = cProfile.Profile()
-                self._prof.runcall(super().on_changes, msg, key)
-                self._prof.dump_stats(os.environ["WMB_PROFILE"])
+            if self.profiler is not None:
+                self.profiler.runcall(super().on_changes, msg, key)
             else:
                 super().on_changes(msg, key)
             t1 = time.monotonic()
@@ -282,10 +299,13 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str) -> None:
                     break
         finally:
             th.stop()
+    if svc.profiler is not None and profile:
+        svc.profiler.dump_stats(profile)
     w0, c0, p0 = marks.get("start", end)
     wall = max(end[0] - w0, 1e-9)
     conn.send(("result", {
         "handler_wall": svc.handler_wall, "handler_cpu": svc.handler_cpu, "made": svc.made,
+        "append_wall": svc.append_wall,
         "thread_cores": (end[1] - c0) / wall, "process_cores": (end[2] - p0) / wall,
         "window_s": wall, "metrics": metrics,
         "store_bytes": sum(p.stat().st_size for p in Path(workdir).glob("worldmodel.sqlite*")),
@@ -295,13 +315,15 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str) -> None:
 # ---- the robot processes --------------------------------------------------------------------
 
 def _robots_main(conn: Connection, ep: str, fleet: str, sc_fields: dict[str, Any],
-                 robots: list[int]) -> None:
-    """Robots ``robots`` of the scenario: a client session, a publisher and a timed replica
-    each; one thread publishes every robot's cycles on schedule."""
+                 robots: list[int], with_replica: list[int]) -> None:
+    """Robots ``robots`` of the scenario: a client session and a publisher each, and a timed
+    replica (those in ``with_replica``) or else a delta subscriber that only counts (a Rust
+    channel: no Python work per delta); one thread publishes every robot's cycles on
+    schedule."""
     import zenoh
 
     from octodiff.common.codec import ZENOH_ENCODING, encode
-    from octodiff.common.keys import RobotKeys
+    from octodiff.common.keys import RobotKeys, WorldModelKeys
     from octodiff.services.session import CallbackThreads, close, undeclare
     from octodiff.services.worldmodel import WorldModelReplica
 
@@ -355,6 +377,7 @@ def _robots_main(conn: Connection, ep: str, fleet: str, sc_fields: dict[str, Any
     sessions: list[Any] = []
     pubs: dict[int, Any] = {}
     replicas: dict[int, TimedReplica] = {}
+    listeners: dict[int, Any] = {}
     cbt = CallbackThreads()
     conn.send(("prepared", None))
     conn.recv()  # the planner is up
@@ -363,12 +386,19 @@ def _robots_main(conn: Connection, ep: str, fleet: str, sc_fields: dict[str, Any
             s = _client(ep)
             sessions.append(s)
             pubs[i] = s.declare_publisher(RobotKeys(fleet, names[i]).changes, encoding=enc)
+            if i not in with_replica:
+                # room for every delta of the run, so the channel never blocks the session
+                listeners[i] = s.declare_subscriber(
+                    WorldModelKeys(fleet).delta,
+                    zenoh.handlers.FifoChannel(len(gen.episodes) + 64))
+                continue
             rep = TimedReplica(s, fleet)
             cbt.declare(rep.start)
             rep.started()
             replicas[i] = rep
         conn.send(("ready", None))
         _, t0 = conn.recv()
+        cpu0 = time.process_time()
         log: list[tuple[int, float, float, int, float]] = []  # robot, stamp, put at, bytes, late
         for off, i, k, data in plan:
             due = t0 + off
@@ -379,18 +409,27 @@ def _robots_main(conn: Connection, ep: str, fleet: str, sc_fields: dict[str, Any
             pubs[i].put(data)
             log.append((i, SENSOR_EPOCH + sc.offset(i, k), t, len(data), t - due))
         conn.send(("published", None))
+        cpu1, t1 = time.process_time(), time.monotonic()
         _, final = conn.recv()
         deadline = time.monotonic() + 20.0
         for rep in replicas.values():
             rep.wait_revision(final, timeout=max(0.0, deadline - time.monotonic()))
-        result = {"log": log, "replicas": {i: {
+        time.sleep(0.3)  # the listeners' last deltas
+        heard = {}
+        for i, sub in listeners.items():
+            n = nbytes = 0
+            while (sample := sub.try_recv()) is not None:
+                n, nbytes = n + 1, nbytes + len(sample.payload)
+            heard[i] = (n, nbytes)
+        result = {"log": log, "listeners": heard, "cores": (cpu1 - cpu0) / (t1 - t0),
+                  "replicas": {i: {
             "applied": r.applied, "arrived": r.arrived, "repaired": sorted(r.repaired),
             "delta_bytes": r.delta_bytes, "revision": r.revision, "resyncs": r.resyncs,
             "full_syncs": r.full_syncs, "errors": r.errors} for i, r in replicas.items()}}
     finally:
         for rep in replicas.values():
             rep.close()
-        for p in pubs.values():
+        for p in [*pubs.values(), *listeners.values()]:
             undeclare(p)
         cbt.join()
         for s in sessions:
@@ -434,8 +473,11 @@ def free_port() -> int:
         return int(s.getsockname()[1])
 
 
-def run_once(sc: Scenario, procs: int) -> dict[str, Any]:
-    """One run of scenario ``sc`` with the robots in ``procs`` processes."""
+def run_once(sc: Scenario, procs: int, replicas: int | None = None,
+             profile: str | None = None) -> dict[str, Any]:
+    """One run of scenario ``sc`` with the robots in ``procs`` processes; ``replicas``: how
+    many robots (spread over the fleet) keep a replica, the others only count the deltas
+    (``None``: all)."""
     import zenoh
 
     from octodiff.common.keys import WorldModelKeys
@@ -444,8 +486,10 @@ def run_once(sc: Scenario, procs: int) -> dict[str, Any]:
     ctx = mp.get_context("spawn")  # zenoh sessions do not survive a fork
     fleet = "bench" + uuid.uuid4().hex[:8]
     ep = f"tcp/127.0.0.1:{free_port()}"
-    groups = [g for g in np.array_split(np.arange(sc.robots), max(1, min(procs, sc.robots)))
-              if len(g)]
+    n_proc = max(1, min(procs, sc.robots))
+    groups = [list(range(g, sc.robots, n_proc)) for g in range(n_proc)]  # phases interleave
+    k = sc.robots if replicas is None else max(1, min(replicas, sc.robots))
+    with_replica = sorted({int(x) for x in np.linspace(0, sc.robots - 1, k).round()})
     children: list[Any] = []
     load0 = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="octodiff-wmbench-") as workdir, \
@@ -453,15 +497,16 @@ def run_once(sc: Scenario, procs: int) -> dict[str, Any]:
                                     multicast_scouting=False)) as router:
         try:
             p_conn, c_conn = ctx.Pipe()
-            planner = ctx.Process(target=_planner_main, args=(c_conn, ep, fleet, workdir),
+            planner = ctx.Process(target=_planner_main,
+                                  args=(c_conn, ep, fleet, workdir, profile),
                                   name="planner", daemon=True)
             planner.start()
             children.append(planner)
             r_conns = []  # the robots start (import, make their messages) meanwhile
             for n, g in enumerate(groups):
                 a, b = ctx.Pipe()
-                p = ctx.Process(target=_robots_main, args=(b, ep, fleet, asdict(sc),
-                                                           [int(i) for i in g]),
+                p = ctx.Process(target=_robots_main, args=(b, ep, fleet, asdict(sc), g,
+                                                           with_replica),
                                 name=f"robots-{n}", daemon=True)
                 p.start()
                 children.append(p)
@@ -511,7 +556,7 @@ def run_once(sc: Scenario, procs: int) -> dict[str, Any]:
                 if p.is_alive():
                     p.terminate()
                     p.join(5)
-    return _figures(sc, procs, state_bytes, st, planner_result, robot_results, load0)
+    return _figures(sc, n_proc, state_bytes, st, planner_result, robot_results, load0)
 
 
 def _figures(sc: Scenario, procs: int, state_bytes: int, status: dict[str, Any],
@@ -521,9 +566,13 @@ def _figures(sc: Scenario, procs: int, state_bytes: int, status: dict[str, Any],
     names = sc.names()
     put_at = {(names[i], stamp): t for i, stamp, t, _, _ in log}
     replicas: dict[int, dict[str, Any]] = {}
+    heard: dict[int, int] = {}
     for r in robots:
         replicas.update(r["replicas"])
-    total, first, to_planner, handling, fanout, apply = [], [], [], [], [], []
+        heard.update(r["listeners"])
+    deltas = len({(source, stamp) for _, source, stamp, _, _ in planner["made"]})
+    heard_bytes = sum(b for _, b in heard.values())
+    total, first, last, to_planner, handling, fanout, apply = [], [], [], [], [], [], []
     pairs = repaired = never = 0
     for rev, source, stamp, h0, h1 in planner["made"]:
         t_rep = put_at[(source, stamp)]
@@ -545,11 +594,12 @@ def _figures(sc: Scenario, procs: int, state_bytes: int, status: dict[str, Any],
         total += lat
         if lat:
             first.append(min(lat))
+            last.append(max(lat))
     bytes_1 = [b for rr in replicas.values() for b in rr["delta_bytes"]]
     delta_bytes = int(np.median(bytes_1)) if bytes_1 else 0
     up = sum(x[3] for x in log) / sc.seconds
     revs = len(planner["made"])
-    expected = sum(1 for e in episodes(sc, sorted(_sample_boxes())) if e.confirms)
+    expected = sum(1 for e in episodes(sc, _sample_boxes()) if e.confirms)
     return {
         "robots": sc.robots, "rate": sc.rate, "seconds": sc.seconds, "procs": procs,
         "change_period": sc.change_period, "cpus": os.cpu_count(),
@@ -562,28 +612,37 @@ def _figures(sc: Scenario, procs: int, state_bytes: int, status: dict[str, Any],
         "delta_bytes": delta_bytes, "state_bytes": state_bytes,
         "state_per_delta": state_bytes / delta_bytes if delta_bytes else float("nan"),
         "uplink_bytes_per_s": up,
-        "downlink_bytes_per_s": sum(bytes_1) / sc.seconds,
-        "downlink_if_full_state_per_s": state_bytes * len(bytes_1) / sc.seconds,
+        "downlink_bytes_per_s": (sum(bytes_1) + heard_bytes) / sc.seconds,
+        "downlink_if_full_state_per_s": state_bytes * (
+            len(bytes_1) + sum(n for n, _ in heard.values())) / sc.seconds,
         "latency": _dist(total), "first_replica": _dist(first),
+        "updates_over_50ms": sum(1 for x in last if x > 0.05),
+        "store_append": _dist(planner["append_wall"]),
         "to_planner": _dist(to_planner), "handling": _dist(handling),
         "fanout": _dist(fanout), "apply": _dist(apply),
         "pairs": pairs, "repaired": repaired, "never": never,
+        "replicas": len(replicas), "gaps": sum(rr["resyncs"] for rr in replicas.values()),
+        "listeners": len(heard), "listener_deltas": sum(n for n, _ in heard.values()),
+        "listener_deltas_expected": deltas * len(heard),
         "replicas_final": sum(1 for rr in replicas.values() if rr["revision"] >= status[
             "revision"]),
+        "replicas_full_syncs": sum(rr["full_syncs"] for rr in replicas.values()),
         "replica_errors": sum(rr["errors"] for rr in replicas.values()),
         "planner_msg_wall": _dist(planner["handler_wall"]),
         "planner_msg_cpu": _dist(planner["handler_cpu"]),
         "planner_thread_cores": planner["thread_cores"],
         "planner_process_cores": planner["process_cores"],
         "planner_busy": sum(planner["handler_wall"]) / planner["window_s"],
+        "robots_cores": sum(r["cores"] for r in robots),
         "store_bytes": planner["store_bytes"],
     }
 
 
 def _sample_boxes() -> list[str]:
+    """The sample World Model's boxes, sorted (every process orders them alike)."""
     from octodiff.sim_feeds.world_model import sample_world_model
 
-    return [n.id for n in sample_world_model().of_name("box")]
+    return sorted(n.id for n in sample_world_model().of_name("box"))
 
 
 # ---- output ----------------------------------------------------------------------------------
@@ -597,9 +656,9 @@ def table(r: dict[str, Any]) -> str:
     lat = r["latency"]
     return "\n".join([
         f"`bench/worldmodel.py`: {r['robots']} robots x {r['rate']:g} reports/s for "
-        f"{r['seconds']:g} s (robots in {r['procs']} processes), a real change per robot every "
-        f"{r['change_period']:g} s; {r['cpus']} cores, load {r['load'][0]} at the start, "
-        f"{r['load_end']} at the end", "",
+        f"{r['seconds']:g} s ({r['replicas']} with a replica; robots in {r['procs']} "
+        f"processes), a real change per robot every {r['change_period']:g} s; {r['cpus']} "
+        f"cores, load {r['load'][0]} at the start, {r['load_end']} at the end", "",
         "| measure | value |", "|---|---|",
         f"| delta of one update / full state, bytes | {r['delta_bytes']:,} / "
         f"{r['state_bytes']:,} ({r['state_per_delta']:.0f}x smaller) |",
@@ -612,17 +671,24 @@ def table(r: dict[str, Any]) -> str:
         f"({lat['n']:,} pairs) | {_ms(lat)} |",
         f"| ... first replica of each update: median / p99 ms | "
         f"{_ms(r['first_replica'], ('median', 'p99'))} |",
+        f"| ... updates not at every other replica within 50 ms | {r['updates_over_50ms']} of "
+        f"{r['updates_timed']} |",
         f"| ... report -> planner handler: median / p99 ms | "
         f"{_ms(r['to_planner'], ('median', 'p99'))} |",
         f"| ... planner handler (confirming message): median / p99 ms | "
         f"{_ms(r['handling'], ('median', 'p99'))} |",
+        f"| ... of it the store's durable write (fsync): median / p99 / max ms | "
+        f"{_ms(r['store_append'], ('median', 'p99', 'max'))} |",
         f"| ... handler end -> replica callback: median / p99 ms | "
         f"{_ms(r['fanout'], ('median', 'p99'))} |",
         f"| ... replica decode + apply: median / p99 ms | {_ms(r['apply'], ('median', 'p99'))} |",
-        f"| delivered from the delta / repaired by since / never (of pairs) | "
+        f"| applied from the delta / from a since-query (poll or gap) / never (pairs) | "
         f"{r['pairs'] - r['repaired'] - r['never']:,} / {r['repaired']} / {r['never']} "
         f"({r['pairs']:,}) |",
-        f"| replicas at the final revision | {r['replicas_final']} of {r['robots']} |",
+        f"| replicas at the final revision (full-state loads, gaps repaired) | "
+        f"{r['replicas_final']} of {r['replicas']} ({r['replicas_full_syncs']}, {r['gaps']}) |",
+        f"| robots without a replica: deltas heard / sent to them | {r['listener_deltas']} / "
+        f"{r['listener_deltas_expected']} |",
         f"| planner per message, wall: median / p90 / p99 / max ms | "
         f"{_ms(r['planner_msg_wall'])} |",
         f"| planner per message, CPU: median / p99 ms | "
@@ -632,7 +698,8 @@ def table(r: dict[str, Any]) -> str:
         f"({100 * r['planner_busy']:.0f} %) |",
         f"| planner: reports received / dropped from its queue | {r['planner_received']:,} / "
         f"{r['planner_dropped']} |",
-        f"| robots' puts later than scheduled, p99 ms | {r['publish_late_p99_ms']:.1f} |",
+        f"| robots' processes: CPU, cores / puts later than scheduled, p99 ms | "
+        f"{r['robots_cores']:.2f} / {r['publish_late_p99_ms']:.1f} |",
     ])
 
 
@@ -645,8 +712,11 @@ SUMMARY_COLS: list[tuple[str, Any]] = [
     ("p99 ms", lambda r: r["latency"]["p99"]),
     ("max ms", lambda r: r["latency"]["max"]),
     ("first replica p99 ms", lambda r: r["first_replica"]["p99"]),
+    ("updates > 50 ms", lambda r: r["updates_over_50ms"]),
+    ("fsync p99 ms", lambda r: r["store_append"]["p99"]),
     ("planner msg p99 ms", lambda r: r["planner_msg_wall"]["p99"]),
     ("planner cores", lambda r: r["planner_process_cores"]),
+    ("robots' cores", lambda r: r["robots_cores"]),
     ("dropped", lambda r: r["planner_dropped"]),
     ("never", lambda r: r["never"]),
 ]
@@ -674,7 +744,8 @@ def summary(runs: list[dict[str, Any]]) -> str:
 def text(r: dict[str, Any]) -> str:
     """One run in a few plain lines."""
     lat = r["latency"]
-    return (f"{r['robots']} robots x {r['rate']:g} Hz, {r['seconds']:g} s, load "
+    return (f"{r['robots']} robots ({r['replicas']} replicas) x {r['rate']:g} Hz, "
+            f"{r['seconds']:g} s, load "
             f"{r['load'][0]}: {r['revision']} updates ({r['updates_expected']} designed); "
             f"delta {r['delta_bytes']} B vs state {r['state_bytes']} B "
             f"({r['state_per_delta']:.0f}x); latency median {lat['median']:.1f} p90 "
@@ -694,8 +765,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--change-period", type=float, default=20.0,
                     help="each robot sees a real change this often, s")
     ap.add_argument("--procs", type=int, default=2, help="processes carrying the robots")
+    ap.add_argument("--replicas", type=int, default=None,
+                    help="robots keeping a replica (spread over the fleet; the others only "
+                    "count deltas, no Python work per delta); default: all")
     ap.add_argument("--repeats", type=int, default=1, help="runs per fleet size")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--profile", metavar="FILE", default=None,
+                    help="cProfile the planner's changes handler into FILE (the last run's; "
+                    "read with python -m pstats FILE); slows the planner down")
     ap.add_argument("--quick", action="store_true", help="a short window (6 s)")
     out = ap.add_mutually_exclusive_group()
     out.add_argument("--markdown", action="store_true", help="Markdown tables for the docs")
@@ -707,8 +784,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--robots {a.robots!r}: expected numbers like 10,100")
     if not sizes or min(sizes) < 2:
         ap.error("--robots: every fleet needs at least 2 robots (one reports, one listens)")
-    if a.rate <= 0 or a.procs < 1 or a.repeats < 1:
-        ap.error("--rate must be positive, --procs and --repeats at least 1")
+    if a.rate <= 0 or a.procs < 1 or a.repeats < 1 or (a.replicas is not None
+                                                        and a.replicas < 1):
+        ap.error("--rate must be positive, --procs, --repeats and --replicas at least 1")
     seconds = a.seconds if a.seconds is not None else (6.0 if a.quick else 20.0)
     runs = []
     for n in sizes:
@@ -719,7 +797,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             ap.error(str(e))
         for _ in range(a.repeats):
-            r = run_once(sc, a.procs)
+            r = run_once(sc, a.procs, a.replicas, a.profile)
             runs.append(r)
             if a.json:
                 print(json.dumps(r), flush=True)

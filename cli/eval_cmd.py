@@ -1,4 +1,7 @@
-"""`octodiff eval`: the seed's evaluation protocol on a scenario set (TPR / FPR, ROC curves)."""
+"""`octodiff eval`: the seed's evaluation protocol on a scenario set (TPR / FPR, ROC curves),
+and `octodiff eval situations`: the object-level situations (World Model updates).
+
+``octodiff eval SET --out DIR`` is short for ``octodiff eval protocol SET --out DIR``."""
 
 from __future__ import annotations
 
@@ -9,8 +12,28 @@ from typing import Annotated, Any
 import typer
 from rich.console import Console
 from rich.table import Table
+from typer.core import TyperGroup
 
 err = Console(stderr=True)
+PROTOCOL = "protocol"
+
+
+class _ProtocolByDefault(TyperGroup):
+    """A first word that is no subcommand is the protocol's scenario set, so the
+    established ``octodiff eval rack-protocol --out DIR`` keeps working."""
+
+    def parse_args(self, ctx: Any, args: list[str]) -> list[str]:
+        if args and args[0] not in self.commands and args[0] not in ctx.help_option_names:
+            args = [PROTOCOL, *args]
+        return list(super().parse_args(ctx, args))
+
+
+app = typer.Typer(
+    cls=_ProtocolByDefault, no_args_is_help=True,
+    help="Evaluations: `octodiff eval SET --out DIR` runs the seed's protocol on a scenario "
+         "set (the `protocol` command); `octodiff eval situations` checks the object-level "
+         "World Model updates of the supermarket situations.",
+)  # fmt: skip
 
 
 def _fail(msg: str) -> typer.Exit:
@@ -79,6 +102,7 @@ def summary_table(res: dict[str, Any]) -> Table:
     return t
 
 
+@app.command(PROTOCOL, short_help="The seed's evaluation protocol: TPR/FPR table and ROC curves.")
 def eval_command(
     scenario_set: Annotated[str, typer.Argument(
         help="a scenario set folder (with set.yaml) or a built-in set: rack-protocol, "
@@ -158,3 +182,87 @@ def eval_command(
         f"{time.perf_counter() - t0:.1f} s; wrote {out / 'results.json'}, "
         f"{out / 'roc_exceeding.png'}, {out / 'roc_missing.png'}"
     )
+
+
+def situations_table(results: list[Any]) -> Table:
+    t = Table(title="object-level situations (World Model)", show_lines=True)
+    for c in ("situation", "expected", "reported", "verdict"):
+        t.add_column(c)
+    for r in results:
+        t.add_row(r.name, r.expected.text(), "\n".join(r.reported()) or "nothing", r.verdict,
+                  style=None if r.ok else "yellow")
+    return t
+
+
+@app.command("situations", short_help="Object-level situations: the World Model updates each "
+             "supermarket situation ends as.")
+def situations_command(
+    markdown: Annotated[bool, typer.Option("--markdown", help="print the table as Markdown "
+                                           "(for docs/quality.md)")] = False,
+    resolution: Annotated[float, typer.Option(help="map leaf size, m")] = 0.04,
+    only: Annotated[list[str] | None, typer.Option(
+        "--only", help="only these situations (repeat, or comma-separated)")] = None,
+    out: Annotated[Path, typer.Option("--out", "-o", help="folder: situations.json, set/ and "
+                                      "maps/ caches")] = Path("eval-situations"),
+    frames: Annotated[int, typer.Option(help="live frames over the drive")] = 75,
+    cycle_frames: Annotated[int, typer.Option(help="frames per comparison cycle")] = 3,
+    intrinsics: Annotated[str, typer.Option(help="vga or qvga")] = "vga",
+    odometry: Annotated[bool, typer.Option(help="raw odometry drift on both recordings "
+                                           "(default: the robot is localised)")] = False,
+    seed: Annotated[int, typer.Option(help="seed of the situations and of sensor noise")] = 0,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """Drive the robot through every supermarket situation as the live pipeline would (live
+    map, a comparison cycle every few frames, association, confirmation, World Model merge
+    rule), compare the accepted updates with the expected ones and print the table; writes
+    OUT/situations.json."""
+    import json
+
+    from pydantic import ValidationError
+
+    from octodiff.common.codec import summarize_validation_error
+    from octodiff.sim_feeds.scenarios import SITUATIONS, open_set
+    from octodiff.sim_feeds.situations import (
+        SituationConfig,
+        markdown_table,
+        run_situations,
+    )
+
+    names = [n.strip() for o in only or [] for n in o.split(",") if n.strip()] or None
+    unknown = sorted(set(names or ()) - set(SITUATIONS))
+    if unknown:  # before the set is generated: that takes seconds
+        raise _fail(f"unknown situations: {', '.join(unknown)}; known: "
+                    f"{', '.join(SITUATIONS)}")
+    try:
+        cfg = SituationConfig(resolution=resolution, frames=frames, cycle_frames=cycle_frames,
+                              intrinsics=intrinsics, odometry=odometry, seed=seed)
+    except ValidationError as e:
+        raise _fail(summarize_validation_error(e)) from None
+    t0 = time.perf_counter()
+    try:
+        with err.status("situations", spinner="dots") as st:
+            say = None if quiet else (lambda m: st.update(m))
+            if say:
+                say("scenario set supermarket")
+            sset = open_set("supermarket", out, seed=seed)
+            results = run_situations(sset, cfg, out / "maps", names, progress=say)
+    except (ValueError, FileNotFoundError, KeyError) as e:
+        raise _fail(str(e)) from None
+    total = time.perf_counter() - t0
+    doc = {"schema": "octodiff.eval.situations/1", "config": cfg.model_dump(mode="json"),
+           "seconds": round(total, 2), "situations": [r.to_doc() for r in results]}
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "situations.json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
+    ok = sum(r.ok for r in results)
+    false = sum(len(r.false_updates) for r in results)
+    summary = (f"{ok}/{len(results)} correct, {false} false update(s); resolution "
+               f"{resolution:g} m, {frames} {intrinsics.upper()} frames per drive, a cycle "
+               f"every {cycle_frames} frames, {'raw odometry' if odometry else 'localised'}; "
+               f"{total:.0f} s")
+    if markdown:
+        typer.echo(markdown_table(results))
+        typer.echo("")
+        typer.echo(summary)
+    else:
+        Console(width=max(Console().width, 120)).print(situations_table(results))
+        typer.echo(summary + f"; wrote {out / 'situations.json'}")

@@ -32,8 +32,8 @@ app.command("demo", short_help="The embedded demo: a simulated robot, every serv
 app.add_typer(map_cmd.app, name="map")
 app.command("compare", short_help="Changes between a model (map or regions) and a target "
             "map.")(compare_cmd.compare)
-app.command("eval", short_help="The seed's evaluation protocol: TPR/FPR table and ROC "
-            "curves.")(eval_cmd.eval_command)
+app.add_typer(eval_cmd.app, name="eval", short_help="Evaluations: the seed's protocol "
+              "(TPR/FPR, ROC curves) and the object-level situations.")
 app.add_typer(sim_cmd.app, name="sim")
 app.command("record", short_help="Record live Zenoh keys into an MCAP file.")(feed_cmd.record)
 app.command("replay", short_help="Replay an MCAP recording onto its Zenoh keys.")(

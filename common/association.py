@@ -14,14 +14,19 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
 2. **Back**: an exceeding report fitting a *removed* solid, covering a good part of it
    (``back_coverage``), is that object ``RETURNED``.
 3. **Content**: a report fitting a box whose footprint it stays inside (``content_margin``
-   from the box's sides) is the box's content: missing -> ``EMPTIED``, exceeding into an
-   empty box -> ``FILLED``.
+   from the box's sides) is the box's content: missing -> ``EMPTIED`` (explained if the box
+   is known empty), exceeding into an empty box -> ``FILLED``.
 4. **Moved**: a missing report fitting solid O, and an exceeding report of similar volume
-   (ratio within ``volume_ratio``) within ``move_radius`` of it that no other object explains,
-   make one ``MOVED`` with ``delta`` = exceeding centre - missing centre (z kept 0 for floor
-   and shelf objects: they slide on their support). Several objects of one rack moving by
-   the same small delta, or structure evidence on both sides, are the **rack nudged**.
-5. **Missing**: a missing report fitting solid O with no partner is O ``MISSING``.
+   (ratio within ``volume_ratio``) that no other object explains, displaced by at most
+   ``move_radius``, make one ``MOVED``. The displacement: along an axis where the exceeding
+   report reaches past O's box on one side only, how far it reaches past it (a move shorter
+   than O uncovers a strip at one end and takes one beyond the other: their centres are
+   about O's length apart, whatever the move); along the other axes the centres'
+   difference (z kept 0 for floor and shelf objects: they slide on their support). Several
+   objects of one rack moving by the same small delta, or structure evidence on both sides,
+   are the **rack nudged**.
+5. **Missing**: a missing report fitting solid O with no partner is O ``MISSING``, unless O
+   moved in this cycle (then it is more of O's old place).
 6. **New**: an exceeding report no object explains is, inside a rack's box, an ``EXTRA``
    box in that rack; elsewhere an ``OBSTACLE`` candidate (the confirmer turns a candidate
    that moves into a ``PERSON``).
@@ -167,6 +172,21 @@ class _Report:
     used: bool = False
 
 
+def _shift(x: _Report, y: _Report, olo: FloatArray, ohi: FloatArray, tol: float
+           ) -> FloatArray:
+    """Displacement of object box [olo, ohi] whose old place reports missing ``x`` and new
+    place exceeding ``y``. An object moved by less than its own length leaves a strip
+    uncovered at one end and takes a strip beyond the other, so the two centres are about one
+    object length apart whatever the move: along an axis where ``y`` reaches past the object
+    on one side only (by more than ``tol``), the move is how far it reaches past it; along
+    the others (``y`` within the old extent, or past both sides) the centres' difference."""
+    d = y.c - x.c
+    past_hi = y.hi > ohi + tol
+    past_lo = y.lo < olo - tol
+    return np.asarray(np.where(past_hi & ~past_lo, y.hi - ohi,
+                               np.where(past_lo & ~past_hi, y.lo - olo, d)), np.float64)
+
+
 def _event(kind: EventKind, rep: _Report | None, *, source: str, stamp: float,
            object_id: str | None = None, name: str = "object", parent: str | None = None,
            delta: FloatArray | None = None, center: FloatArray | None = None,
@@ -245,9 +265,12 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         k = best(x, solids)
         if k is None:
             continue
-        if index.names[k] == "box" and index.fill[k] > 0 and inside_sides(x, k):
-            out.events.append(_event(EventKind.EMPTIED, x, source=source, stamp=stamp,
-                                     object_id=index.ids[k], name="box"))
+        if index.names[k] == "box" and inside_sides(x, k):
+            if index.fill[k] > 0:
+                out.events.append(_event(EventKind.EMPTIED, x, source=source, stamp=stamp,
+                                         object_id=index.ids[k], name="box"))
+            else:  # the content of a box known to be empty: already in the model
+                out.explained += 1
             x.used = True
         else:
             miss_obj.append((x, k))
@@ -269,18 +292,19 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     for x, k in sorted(miss_obj, key=lambda t: -t[0].r.volume):
         name = index.names[k]
         radius = p.move_radius.get(name, 0.3)
-        best_j, best_d = -1, np.inf
+        best_j, best_d, best_delta = -1, np.inf, np.zeros(3)
         for j, y in enumerate(exceeding):
             if y.used or (j in exc_in and exc_in[j] != k):
                 continue
             ratio = max(y.r.volume, 1e-12) / max(x.r.volume, 1e-12)
-            dist = float(np.linalg.norm(y.c - x.c))  # 3D: a box on another shelf is no shift
+            shift = _shift(x, y, index.lo[k], index.hi[k], g)
+            dist = float(np.linalg.norm(shift))  # 3D: a box on another shelf is no shift
             if dist <= radius and 1 / p.volume_ratio <= ratio <= p.volume_ratio \
                     and dist < best_d:
-                best_j, best_d = j, dist
+                best_j, best_d, best_delta = j, dist, shift
         if best_j >= 0:
             y = exceeding[best_j]
-            delta = y.c - x.c
+            delta = best_delta
             if name in SLIDING_NAMES:
                 delta = np.array([delta[0], delta[1], 0.0])
             x.used = y.used = True
@@ -324,12 +348,17 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         out.events.append(_event(EventKind.MOVED, y, source=source, stamp=stamp,
                                  object_id=index.ids[k], name=index.names[k], delta=d,
                                  volume=x.r.volume + y.r.volume))
-    # 5. missing
+    # 5. missing (what is left of an object that moved is its old place: part of the move)
+    moved = {k for k, _x, _y, _d in moves}
     for x, k in miss_obj:
-        if not x.used:
+        if x.used:
+            continue
+        if k in moved:
+            out.explained += 1
+        else:
             out.events.append(_event(EventKind.MISSING, x, source=source, stamp=stamp,
                                      object_id=index.ids[k], name=index.names[k]))
-            x.used = True
+        x.used = True
     out.unexplained_missing = sum(1 for x in missing if not x.used)
     # 6. new things
     for j, x in enumerate(exceeding):

@@ -502,15 +502,32 @@ def _check_pcd_fields(
             raise CloudFormatError(f"{p}: PCD field {name!r} has COUNT {count} (must be >= 1)")
 
 
-def _count_tokens(f: Any, block: int = 1 << 20) -> int:
-    """Whitespace-separated tokens from ``f``'s position to its end, read in blocks (a
-    token cut by a block boundary counts once), so memory stays one block whatever the file."""
+# Bytes an ASCII cloud's numbers are written with (PCL writes "nan"; "inf" too).
+_NUMBER_BYTES = b"0123456789+-.eE" + b"nanNaNinfINF" + b" \t\r\n\v\f"
+
+
+def _non_number_byte(chunk: bytes) -> int:
+    """Index of the first byte that cannot be part of a number or whitespace, else -1
+    (``bytes.translate`` deletes the allowed ones in C: no per-token loop)."""
+    left = chunk.translate(None, _NUMBER_BYTES)
+    return -1 if not left else chunk.index(left[:1])
+
+
+def _count_tokens(p: Path, f: Any, block: int = 1 << 20) -> int:
+    """Whitespace-separated numbers from ``f``'s position to its end, read in blocks (a
+    token cut by a block boundary counts once), so memory stays one block whatever the file;
+    a byte that belongs in no number raises (open3d would silently read it as 0)."""
     n = 0
     prev_open = False  # the previous block ended inside a token
     while True:
+        at = f.tell()
         chunk = f.read(block)
         if not chunk:
             return n
+        bad = _non_number_byte(chunk)
+        if bad >= 0:
+            raise CloudFormatError(f"{p}: ASCII data holds {chunk[bad:bad + 1]!r} at byte "
+                                   f"{at + bad}, not a number")
         n += len(chunk.split())
         if prev_open and not chunk[:1].isspace():
             n -= 1
@@ -524,7 +541,7 @@ def _check_pcd_payload(p: Path, f: Any, h: PcdHeader) -> None:
     expected = h.points * h.point_step
     if h.data == "ascii":
         n_values = h.points * sum(h.counts)
-        n_tokens = _count_tokens(f)
+        n_tokens = _count_tokens(p, f)
         if n_tokens < n_values:
             raise CloudFormatError(
                 f"{p}: truncated ASCII PCD: {n_tokens} values for {h.points} points "
@@ -617,7 +634,15 @@ def _read_ply_vertex_count(p: Path) -> int:
     if fmt == "ascii":
         with p.open("rb") as f:
             f.seek(header_bytes)
-            n_lines = sum(1 for ln in f if ln.strip())
+            n_lines = 0
+            at = header_bytes
+            for ln in f:
+                bad = _non_number_byte(ln)
+                if bad >= 0:
+                    raise CloudFormatError(f"{p}: ASCII data holds {ln[bad:bad + 1]!r} at byte "
+                                           f"{at + bad}, not a number")
+                n_lines += bool(ln.strip())
+                at += len(ln)
         need = sum(e[1] for e in upto)
         if n_lines < need:
             raise CloudFormatError(

@@ -10,7 +10,12 @@ and not in this one is *withdrawn* by that robot.
 A track is confirmed (emitted once, as one merged :class:`ObjectEvent`) when
 
 * it was observed in at least ``min_observations`` cycles over at least ``min_seconds`` of
-  sensor time, without a moment when no robot reported it (a flicker starts over),
+  sensor time, without a moment when no robot reported it (a flicker starts over); a cycle
+  whose report repeats the robot's previous one exactly (same volume, confidence and size)
+  below ``certain`` confidence is no new observation: every cycle compares the whole map, so
+  a region nobody looked at again is reported again unchanged, and weak evidence (a surface
+  crossed by a few grazing rays, the trail of something that moved on) must not grow into a
+  change by mere repetition,
 * the robots currently reporting it outnumber the robots that reported it and stopped, and
   no other live track about the same object has as much support (two robots telling
   different stories wait for more evidence),
@@ -39,6 +44,12 @@ from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
 __all__ = ["ConfirmationParams", "Confirmer", "Track"]
 
 _SPATIAL = (EventKind.EXTRA, EventKind.OBSTACLE)
+#: what a cycle said about a track: (volume, confidence, size) of each of its reports
+Evidence = tuple[float, float, tuple[float, float, float]]
+
+
+def _volume(said: frozenset[Evidence] | None) -> float:
+    return sum(v for v, _, _ in said) if said else 0.0
 
 
 class ConfirmationParams(BaseModel):
@@ -53,6 +64,9 @@ class ConfirmationParams(BaseModel):
     still_radius: float = Field(0.25, gt=0.0, description="a new thing is confirmed only if "
                                 "it stayed within this of where it was first seen, m")
     agree_tolerance: float = Field(0.1, gt=0.0, description="robots' deltas agree within, m")
+    certain: float = Field(0.65, ge=0.0, le=1.0, description="a report this confident counts "
+                           "as an observation even when it repeats the last one (cells at "
+                           "the sensor model's clamping give ~0.72)")
 
 
 @dataclass
@@ -75,6 +89,7 @@ class Track:
     volume: float = 0.0
     confidence: float = 0.0
     deltas: dict[str, np.ndarray] = field(default_factory=dict)  # latest per robot
+    evidence: dict[str, frozenset[Evidence]] = field(default_factory=dict)  # last, per robot
     emitted: bool = False
     person: bool = False
 
@@ -112,6 +127,8 @@ class Confirmer:
         events confirmed by it: writing events for the World Model and ``PERSON`` events
         for notifications, each once."""
         seen: set[tuple[str, str]] = set()
+        evidence: dict[tuple[str, str], set[Evidence]] = {}
+        certain: set[tuple[str, str]] = set()
         for e in events:
             if e.kind is EventKind.ROBOT:
                 continue
@@ -126,9 +143,11 @@ class Confirmer:
             elif not t.supporters and not t.emitted:
                 # every robot had stopped seeing it: a flicker starts over
                 t.observations, t.first_seen = 0, stamp
-            if key not in seen:
-                t.observations += 1
-                seen.add(key)
+            evidence.setdefault(key, set()).add(
+                (round(e.volume, 9), round(e.confidence, 4), e.size))
+            if e.confidence >= self.params.certain:
+                certain.add(key)
+            seen.add(key)
             t.last_seen = max(t.last_seen, stamp)
             t.supporters.add(robot)
             t.withdrawn.discard(robot)
@@ -142,6 +161,17 @@ class Confirmer:
                 t.deltas[robot] = np.asarray(e.delta, np.float64)
             if t.kind is EventKind.OBSTACLE and e.kind is EventKind.EXTRA:
                 t.kind, t.name = e.kind, e.name
+        for key in seen:
+            # the same uncertain evidence again is the same map content re-compared (nothing
+            # new was seen there: a surface seen once from a grazing angle, a trail left by
+            # something that moved on), not another observation
+            t = self.tracks[key]
+            said = frozenset(evidence[key])
+            before = t.evidence.get(robot)
+            if t.observations == 0 or key in certain or (
+                    said != before and _volume(said) >= _volume(before)):
+                t.observations += 1
+            t.evidence[robot] = said
         for key in self._by_robot.get(robot, set()) - seen:
             t = self.tracks.get(key)
             if t is not None:

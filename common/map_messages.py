@@ -71,7 +71,9 @@ class MapDelta(Message):
     ``b = cell key >> 3``). ``keys`` / ``depth`` / ``log_odds``: every leaf of the map inside
     those blocks (depth 13..16; a coarser pruned leaf covering a block is sent as that block's
     depth-13 leaf). A replica replaces the content of each listed block with these leaves.
-    ``seq`` counts deltas from 1 (a gap means a lost delta: query ``map/full``)."""
+    ``seq`` increases by one per delta of one mapper run (a gap means a lost delta: query
+    ``map/full``); a restarted mapper starts at its start time in Unix milliseconds, so its
+    first delta is a gap for every consumer, which re-syncs."""
 
     SCHEMA: ClassVar[str] = "octodiff.MapDelta"
     VERSION: ClassVar[int] = 1

@@ -54,33 +54,80 @@ def _axis_init(k0, o, d, resolution):  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, inline="always")
-def _walk(scratch, idx, idx_end, n_end, flen, tD, dD, sD, iD, tA, dA, sA, iA, tB, dB, sB, iB):  # type: ignore[no-untyped-def]
+def _first(a, b, wins_tie):  # type: ignore[no-untyped-def]
+    """Is the crossing at a stepped before the one at b (on a tie: if a's axis wins)?"""
+    return a <= b if wins_tie else a < b
+
+
+@nb.njit(cache=True, inline="always")
+def _walk(scratch, idx, idx_end, n_end, n_free, flen, tD, dD, sD, tA, dA, sA, tB, dB, sB,  # type: ignore[no-untyped-def]
+          DA, DB, AB):
     """The incremental phase of OctoMap's DDA with axes given as (D)ominant, A, B.
 
     OctoMap steps along the axis of smallest tMax; on ties z beats y beats x (the order its
-    nested comparisons imply); the axis ids iD/iA/iB keep that rule. Testing the dominant
-    axis first keeps the branch predictable, which is most of the speed. ``idx`` is the
-    scratch index (x fastest), stepped by the signed strides sD/sA/sB. Every axis moves
-    monotonically towards the end cell, so it can only be reached after exactly ``n_end``
-    steps; the scratch box (origin and end cells padded by one) holds the walk until the
-    length test ends it, and the bounds test guards memory regardless."""
-    size = scratch.shape[0]
-    for n in range(1, MAX_STEPS):
-        if (tD < tA or (tD == tA and iD > iA)) and (tD < tB or (tD == tB and iD > iB)):
+    nested comparisons imply): the literal flags say which axis wins a tie (DA: D over A, DB:
+    D over B, AB: A over B), so each call site compiles to plain comparisons. Testing the
+    dominant axis first keeps the branch predictable, which is most of the speed. ``idx`` is
+    the scratch index (x fastest), stepped by the signed strides sD/sA/sB.
+
+    OctoMap ends a ray at the end cell (reachable only after exactly ``n_end`` steps, since
+    every axis moves monotonically towards it) or once all of tMax pass the ray's length.
+    Neither can happen before step ``n_free`` (the caller's lower bound on the crossings
+    within the length), so those steps skip both tests. The scratch box (origin and end cells
+    padded by one) holds the walk until the tests end it; the bounds test guards memory
+    regardless. The index is unsigned so that indexing needs no wraparound."""
+    size = np.uint64(scratch.shape[0])
+    u = np.uint64(idx)
+    n = 1
+    while n < n_free:
+        if _first(tD, tA, DA) and _first(tD, tB, DB):
             tD += dD
-            idx += sD
-        elif tA < tB or (tA == tB and iA > iB):
+            u += np.uint64(sD)
+        elif _first(tA, tB, AB):
             tA += dA
-            idx += sA
+            u += np.uint64(sA)
         else:
             tB += dB
-            idx += sB
-        if n == n_end and idx == idx_end:
+            u += np.uint64(sB)
+        if u >= size:
             return
-        if min(min(tD, tA), tB) > flen or not 0 <= idx < size:
+        if scratch[u] == 0:  # read first: rays share cells near the origin
+            scratch[u] = 1
+        n += 1
+    u_end = np.uint64(idx_end)
+    while n < MAX_STEPS:
+        if _first(tD, tA, DA) and _first(tD, tB, DB):
+            tD += dD
+            u += np.uint64(sD)
+        elif _first(tA, tB, AB):
+            tA += dA
+            u += np.uint64(sA)
+        else:
+            tB += dB
+            u += np.uint64(sB)
+        if n == n_end and u == u_end:
             return
-        if scratch[idx] == 0:  # read first: rays share cells near the origin
-            scratch[idx] = 1
+        if min(min(tD, tA), tB) > flen or u >= size:
+            return
+        if scratch[u] == 0:
+            scratch[u] = 1
+        n += 1
+
+
+@nb.njit(cache=True, inline="always")
+def _walk_ray(scratch, idx, idx_end, n_end, n_free, flen, tx, ddx, stx, ty, ddy, sty, tz, ddz,  # type: ignore[no-untyped-def]
+              stz):
+    """`_walk` with the axis of the smallest tDelta (largest direction component) first;
+    which axis goes first changes only the speed, not the cells."""
+    if ddx <= ddy and ddx <= ddz:
+        _walk(scratch, idx, idx_end, n_end, n_free, flen, tx, ddx, stx, ty, ddy, sty,
+              tz, ddz, stz, False, False, False)
+    elif ddy <= ddz:
+        _walk(scratch, idx, idx_end, n_end, n_free, flen, ty, ddy, sty, tx, ddx, stx,
+              tz, ddz, stz, True, False, False)
+    else:
+        _walk(scratch, idx, idx_end, n_end, n_free, flen, tz, ddz, stz, tx, ddx, stx,
+              ty, ddy, sty, True, True, False)
 
 
 @nb.njit(cache=True)
@@ -123,21 +170,8 @@ def _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch
     # the start point), the end cell is unreachable; the length test ends the walk then.
     n_end = abs(kex - k0x) + abs(key_ - k0y) + abs(kez - k0z)
     stx, sty, stz = ax_, ay_ * dims[0], az_ * dims[0] * dims[1]
-    fl = np.float64(length)
-    ax, ay, az = abs(dx), abs(dy), abs(dz)
-    if ax >= ay and ax >= az:
-        _walk(scratch, idx, idx_end, n_end, fl, tx, ddx, stx, 0, ty, ddy, sty, 1, tz, ddz, stz, 2)
-    elif ay >= az:
-        _walk(scratch, idx, idx_end, n_end, fl, ty, ddy, sty, 1, tx, ddx, stx, 0, tz, ddz, stz, 2)
-    else:
-        _walk(scratch, idx, idx_end, n_end, fl, tz, ddz, stz, 2, tx, ddx, stx, 0, ty, ddy, sty, 1)
-
-
-@nb.njit(cache=True)
-def _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims):  # type: ignore[no-untyped-def]
-    """Mark the cells from origin o to end e (end cell excluded) as free (1), exactly the
-    cells of OctoMap's ``computeRayKeys``."""
-    _trace_free_from(ox, oy, oz, ex, ey, ez, 0.0, resolution, res_factor, scratch, k0, dims)
+    _walk_ray(scratch, idx, idx_end, n_end, 1, np.float64(length), tx, ddx, stx, ty, ddy, sty,
+              tz, ddz, stz)
 
 
 @nb.njit(cache=True, inline="always")
@@ -174,21 +208,146 @@ def _mark_hits(points, hit, res_factor, scratch, k0, dims):  # type: ignore[no-u
                 scratch[j] = 2
 
 
+# --------------------------------------------------------------------------------------------
+# Exact mode: every ray of a scan from one origin.
+#
+# The rays are set up CHUNK at a time in one branch-free pass over arrays (so the compiler
+# vectorises the divisions and square roots), with everything that depends only on the origin
+# hoisted out: its cell, its scratch index and its distances to the borders of its cell.
+
+CHUNK = 256
+TASKS = 64
+# Per-ray state in the chunk arrays: F rows (float64) and I rows (int64).
+F_T, F_D, F_LEN = 0, 3, 6  # tMax x/y/z, tDelta x/y/z, ray length
+I_STEP, I_END, I_NEND, I_NFREE, I_OK = 0, 3, 4, 5, 6  # strides x/y/z, end index, steps
+
+
+@nb.njit(cache=True, inline="always")
+def _crossings_within(t0, dd, length):  # type: ignore[no-untyped-def]
+    """A lower bound on #{j >= 0 : tMax after j steps <= length} along one moving axis.
+    The repeated sums t0 + dd + dd ... drift from t0 + j dd by at most j + 2 roundings;
+    the slack allows 2^7 times that."""
+    q = (length - t0) / dd
+    slack = (abs(q) + 16.0) * 2.0**-46 * (length + abs(t0) + dd)
+    c = np.floor((length - t0 - slack) / dd) + 1.0
+    return np.int64(min(c, 1e9)) if c > 0.0 else 0
+
+
+@nb.njit(cache=True, inline="always")
+def _setup_rays(points, lo, hi, origin, max_range, resolution, k_origin, border, k0, dims,  # type: ignore[no-untyped-def]
+                F, I, hit_idx):
+    """DDA start state of rays lo..hi (as `_trace_free_from` with t0 = 0 would compute it)
+    into F / I column j = i - lo, and each ray's occupied cell (or -1) into hit_idx[i].
+
+    OctoMap's max-range clip and the direction set-up share one square root: an unclipped
+    ray's direction is the point's offset itself. ``border[a, s]`` is the distance from the
+    origin to its cell's border along axis a in step direction s (0: +, 1: -).
+    I_NFREE is a lower bound on the crossings within the ray's length (see `_walk`)."""
+    res_factor = 1.0 / resolution
+    lim = 2 * KEY_OFFSET
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    r = np.float32(max_range)
+    for j in range(hi - lo):
+        i = lo + j
+        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+        d0 = np.float32(px - ox)
+        d1 = np.float32(py - oy)
+        d2 = np.float32(pz - oz)
+        n2 = np.float32(np.float32(np.float32(d0 * d0) + np.float32(d1 * d1)) + np.float32(d2 * d2))
+        norm = math.sqrt(np.float64(n2))
+        clip = max_range >= 0.0 and norm > max_range
+        inv = np.float32(norm)
+        ex = np.float32(ox + np.float32(np.float32(d0 / inv) * r)) if clip else px
+        ey = np.float32(oy + np.float32(np.float32(d1 / inv) * r)) if clip else py
+        ez = np.float32(oz + np.float32(np.float32(d2 / inv) * r)) if clip else pz
+        dx = np.float32(ex - ox) if clip else d0
+        dy = np.float32(ey - oy) if clip else d1
+        dz = np.float32(ez - oz) if clip else d2
+        m2 = np.float32(np.float32(np.float32(dx * dx) + np.float32(dy * dy)) + np.float32(dz * dz))
+        length = np.float32(math.sqrt(np.float64(m2))) if clip else inv
+        ok = length > 0
+        ln = length if ok else np.float32(1.0)
+        dx = np.float32(dx / ln)
+        dy = np.float32(dy / ln)
+        dz = np.float32(dz / ln)
+        kx, ky, kz = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
+        ok = ok and 0 <= kx < lim and 0 <= ky < lim and 0 <= kz < lim
+        ok = ok and not (kx == k_origin[0] and ky == k_origin[1] and kz == k_origin[2])
+        x, y, z = kx - k0[0], ky - k0[1], kz - k0[2]
+        in_box = 0 <= x < dims[0] and 0 <= y < dims[1] and 0 <= z < dims[2]
+        end = (z * dims[1] + y) * dims[0] + x
+        hit_idx[i] = end if (in_box and not clip) else -1
+        fl = np.float64(length)
+        fx, fy, fz = np.float64(dx), np.float64(dy), np.float64(dz)
+        tx = (border[0, 0] if dx > 0 else border[0, 1]) / fx if dx != 0 else _BIG
+        ty = (border[1, 0] if dy > 0 else border[1, 1]) / fy if dy != 0 else _BIG
+        tz = (border[2, 0] if dz > 0 else border[2, 1]) / fz if dz != 0 else _BIG
+        ddx = resolution / abs(fx) if dx != 0 else _BIG
+        ddy = resolution / abs(fy) if dy != 0 else _BIG
+        ddz = resolution / abs(fz) if dz != 0 else _BIG
+        F[F_T, j], F[F_T + 1, j], F[F_T + 2, j] = tx, ty, tz
+        F[F_D, j], F[F_D + 1, j], F[F_D + 2, j] = ddx, ddy, ddz
+        F[F_LEN, j] = fl
+        I[I_STEP, j] = 1 if dx > 0 else (-1 if dx < 0 else 0)
+        I[I_STEP + 1, j] = dims[0] if dy > 0 else (-dims[0] if dy < 0 else 0)
+        I[I_STEP + 2, j] = dims[0] * dims[1] if dz > 0 else (-dims[0] * dims[1] if dz < 0 else 0)
+        I[I_END, j] = end
+        n_end = abs(kx - k_origin[0]) + abs(ky - k_origin[1]) + abs(kz - k_origin[2])
+        I[I_NEND, j] = n_end
+        n_free = _crossings_within(tx, ddx, fl) if dx != 0 else 0
+        n_free += _crossings_within(ty, ddy, fl) if dy != 0 else 0
+        n_free += _crossings_within(tz, ddz, fl) if dz != 0 else 0
+        I[I_NFREE, j] = min(n_free, n_end)
+        I[I_OK, j] = 1 if (ok and in_box) else 0
+
+
 @nb.njit(cache=True, parallel=True)
 def mark_scan(points, origin, max_range, resolution, scratch, k0, dims):  # type: ignore[no-untyped-def]
     """Mark one scan into ``scratch`` (a box of cells starting at key ``k0``, x fastest):
-    free cells of all rays in parallel, then the occupied end cells, which win."""
+    free cells of all rays in parallel, then the occupied end cells, which win. The same
+    cells as `_trace_free_from` with t0 = 0 per ray, then `_mark_hits`."""
     res_factor = 1.0 / resolution
     n = points.shape[0]
-    hit = np.zeros(n, dtype=np.bool_)
-    ox, oy, oz = origin[0], origin[1], origin[2]
+    hit_idx = np.empty(n, dtype=np.int64)
+    lim = 2 * KEY_OFFSET
+    k_origin = np.empty(3, dtype=np.int64)
+    border = np.empty((3, 2), dtype=np.float64)
+    for a in range(3):
+        k_origin[a] = _key(origin[a], res_factor)
+        centre = (np.float64(k_origin[a] - KEY_OFFSET) + 0.5) * resolution
+        border[a, 0] = (centre + np.float64(np.float32(resolution * 0.5))) - np.float64(origin[a])
+        border[a, 1] = (centre + np.float64(np.float32(-resolution * 0.5))) - np.float64(origin[a])
+    start = _index(k0, dims, k_origin[0], k_origin[1], k_origin[2])
+    traced = start >= 0 and 0 <= k_origin[0] < lim and 0 <= k_origin[1] < lim and 0 <= k_origin[2] < lim
+    n_chunks = (n + CHUNK - 1) // CHUNK
+    any_ray = np.zeros(TASKS, dtype=np.bool_)
+    # each task takes every TASKS-th chunk and the threads split the tasks evenly, so every
+    # thread gets chunks from all over the scan: neighbouring chunks cost alike (image
+    # rows), so the threads finish together
+    for t in nb.prange(TASKS):
+        F = np.empty((7, CHUNK), dtype=np.float64)
+        I = np.empty((7, CHUNK), dtype=np.int64)
+        for c in range(t, n_chunks, TASKS):
+            lo = c * CHUNK
+            hi = min(n, lo + CHUNK)
+            _setup_rays(points, lo, hi, origin, max_range, resolution, k_origin, border, k0,
+                        dims, F, I, hit_idx)
+            if not traced:
+                continue
+            for j in range(hi - lo):
+                if I[I_OK, j] == 0:
+                    continue
+                if not any_ray[t]:
+                    any_ray[t] = True
+                    if scratch[start] == 0:
+                        scratch[start] = 1
+                _walk_ray(scratch, start, I[I_END, j], I[I_NEND, j], I[I_NFREE, j],
+                          F[F_LEN, j], F[F_T, j], F[F_D, j], I[I_STEP, j],
+                          F[F_T + 1, j], F[F_D + 1, j], I[I_STEP + 1, j],
+                          F[F_T + 2, j], F[F_D + 2, j], I[I_STEP + 2, j])
     for i in nb.prange(n):
-        ex, ey, ez, is_hit = _clip_to_range(
-            ox, oy, oz, points[i, 0], points[i, 1], points[i, 2], max_range
-        )
-        hit[i] = is_hit
-        _trace_free(ox, oy, oz, ex, ey, ez, resolution, res_factor, scratch, k0, dims)
-    _mark_hits(points, hit, res_factor, scratch, k0, dims)
+        if hit_idx[i] >= 0:
+            scratch[hit_idx[i]] = 2
 
 
 @nb.njit(cache=True, parallel=True)

@@ -96,15 +96,27 @@ class WorldModelStore:
         finally:
             self._db.execute("PRAGMA synchronous=FULL")
 
-    def compact(self, wm: WorldModel) -> None:
-        """Make ``wm`` (which must hold every stored update) the new base."""
-        if wm.revision < self.revision():
-            raise ValueError(f"model at {wm.revision} is behind the store at {self.revision()}")
-        doc = json.dumps(wm.graph.to_doc())
+    def compact(self, keep: int) -> int:
+        """Fold all but the newest ``keep`` updates into the base (the store stays as big as
+        the model plus ``keep`` updates; ``since`` queries after a restart reach back
+        ``keep`` revisions). Returns the new base revision."""
+        base = self._db.execute("SELECT revision, fleet, doc FROM base").fetchone()
+        if base is None:
+            raise ValueError(f"{self.path}: no World Model stored yet")
+        cut = self.revision() - max(keep, 0)
+        if cut <= int(base[0]):
+            return int(base[0])
+        graph, _ = SceneGraph.from_doc(json.loads(base[2]))
+        wm = WorldModel(graph, revision=int(base[0]), fleet=str(base[1]), history=1)
+        for _rev, payload in self._db.execute(
+                "SELECT revision, payload FROM updates WHERE revision > ? AND revision <= ? "
+                "ORDER BY revision", (wm.revision, cut)):
+            wm.apply_update(decode(payload, WorldModelUpdate))
         with self._tx():
             self._db.execute("INSERT OR REPLACE INTO base VALUES (1, ?, ?, ?)",
-                             (wm.revision, wm.fleet, doc))
+                             (wm.revision, wm.fleet, json.dumps(wm.graph.to_doc())))
             self._db.execute("DELETE FROM updates WHERE revision <= ?", (wm.revision,))
+        return wm.revision
 
     # ---- reading --------------------------------------------------------------------------
 
@@ -152,4 +164,13 @@ class _Tx:
         self.db.execute("BEGIN IMMEDIATE")
 
     def __exit__(self, exc_type: object, *exc: object) -> None:
-        self.db.execute("COMMIT" if exc_type is None else "ROLLBACK")
+        if exc_type is not None:
+            self.db.execute("ROLLBACK")
+            return
+        try:
+            self.db.execute("COMMIT")
+        except sqlite3.Error:
+            # a failed COMMIT (disk full) "may or may not" roll back: make sure it did
+            if self.db.in_transaction:
+                self.db.execute("ROLLBACK")
+            raise

@@ -4,10 +4,10 @@
   default: OctoMap semantics, rays traced only where a coarser pixel grid does not already
   cover them); world :class:`PointCloud` s with ``insert_point_cloud``.
 * A :class:`MapDelta` of the changed 8^3 blocks (see :mod:`octodiff.common.map_delta`) goes
-  out on ``map/delta`` right after an integrated frame, unless more scans already wait in the
-  queue (they are integrated first and share the delta, so a mapper that fell behind spends
-  its time integrating; changes are held at most ``MAX_HOLD_S`` that way), and at most one
-  per ``delta_period`` seconds (a rate cap: a timer sends what the cap held back).
+  out on ``map/delta`` right after an integrated frame, at most one per ``delta_period``
+  seconds: a rate cap, so frames that come sooner share the next delta, which a timer sends
+  if no frame comes to trigger it. (Holding deltas back while more frames are queued was
+  tried: a mapper near its capacity nearly always has one queued, and held them far longer.)
 * Delta numbers (``seq``) of a run start at its start time in Unix milliseconds, not at 0:
   a restarted mapper's deltas then number after its previous run's, so the comparator's
   replica sees a gap and re-syncs from ``map/full``, rather than dropping them as deltas it
@@ -98,10 +98,6 @@ def snapshot_leaves(m: OccupancyMap, bbox: tuple[float, ...] | None = None) -> L
 
 # A '#' line in the header: OctoMap's readHeader (and ours) skip it, so the snapshot stays a
 # plain .ot file that octovis / octomap_server load.
-#: Longest a change waits for a delta because more scans keep queueing (a mapper that cannot
-#: keep up still reports its map this often).
-MAX_HOLD_S = 0.25
-
 _META = re.compile(rb"^# octodiff-mapper scans=(\d+) stamp=(\S+)\r?$", re.MULTILINE)
 
 
@@ -145,6 +141,15 @@ def read_snapshot(path: Path) -> tuple[OccupancyMap, int, float]:
     return OccupancyMap.from_leaves(f.leaves), scans, stamp
 
 
+def _free_name(path: Path) -> Path:
+    """``path``, or ``path-1``, ``path-2``... the first that does not exist."""
+    out, n = path, 0
+    while out.exists():
+        n += 1
+        out = path.with_name(f"{path.name}-{n}")
+    return out
+
+
 class MapperService(Service[MapperSettings, MapperParams]):
     name = "mapper"
     Settings = MapperSettings
@@ -162,11 +167,9 @@ class MapperService(Service[MapperSettings, MapperParams]):
         self.map = self._initial_map()
         self._flushed_scans = self.scans  # scans already in a delta
         self._next_delta = 0.0  # monotonic time the rate cap allows the next delta
-        self._pending_since = 0.0  # monotonic time of the oldest change not in a delta
         self._snapshot_scans = self.scans  # scans already in the snapshot file
         self.snapshots = 0
         self.delta_key = rk.map_delta
-        self.scan_keys = (rk.scan_depth, rk.scan_cloud)
         self.declare_publisher(self.delta_key)
         self.subscribe(rk.scan_depth, PosedDepth, self.on_depth)
         self.subscribe(rk.scan_cloud, PointCloud, self.on_cloud)
@@ -192,8 +195,8 @@ class MapperService(Service[MapperSettings, MapperParams]):
                                          f"configured {s.resolution:g} m")
                 except (OSError, ValueError) as e:
                     self.scans, self.stamp = 0, 0.0
-                    aside = snap.with_name(
-                        f"{snap.name}.corrupt-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}")
+                    aside = _free_name(snap.with_name(
+                        f"{snap.name}.corrupt-{time.strftime('%Y%m%dT%H%M%SZ', time.gmtime())}"))
                     os.replace(snap, aside)
                     self.log.error("snapshot %s not used (%s): moved to %s; starting without "
                                    "it", snap, e, aside.name)
@@ -224,8 +227,6 @@ class MapperService(Service[MapperSettings, MapperParams]):
     # ---- input ------------------------------------------------------------------------------
 
     def _done(self, stamp: float, t0: float) -> None:
-        if self.scans == self._flushed_scans:
-            self._pending_since = time.monotonic()
         self.scans += 1
         self.stamp = max(self.stamp, stamp)
         self.integrate_s += time.perf_counter() - t0
@@ -253,15 +254,8 @@ class MapperService(Service[MapperSettings, MapperParams]):
     # ---- output -----------------------------------------------------------------------------
 
     def _flush_if_due(self) -> None:
-        if self.scans == self._flushed_scans:
-            return
-        now = time.monotonic()
-        if now < self._next_delta:
-            return
-        if now < self._pending_since + MAX_HOLD_S and any(self.queued(k) for k in
-                                                          self.scan_keys):
-            return  # the next scan's delta will carry these changes too
-        self.flush()
+        if self.scans != self._flushed_scans and time.monotonic() >= self._next_delta:
+            self.flush()
 
     def flush(self) -> None:
         """Publish the delta of the blocks changed since the last one (if any)."""

@@ -8,7 +8,9 @@ The service (scope ``worldmodel``):
 * listens to every robot's ``changes``: per message, :func:`associate` turns the clusters
   into object observations, the :class:`Confirmer` keeps those that persist and agree, and
   :meth:`WorldModel.accept` applies the merge rule; each accepted update is **written to the
-  store before it is announced** on ``worldmodel/delta``;
+  store before it is announced** on ``worldmodel/delta``; one the store cannot take (disk
+  full, I/O error) is dropped and the model goes back to the stored revision (metrics
+  ``store_errors``, ``updates_dropped``);
 * keeps each robot's recent poses (``pose``, :class:`RobotPose`: the last
   ``robot_trail_seconds`` of them) so a cluster another robot's body or trail makes is not
   a change;
@@ -99,8 +101,10 @@ class WorldModelSettings(ServiceSettings):
     store: str | None = None
     #: robots whose changes are taken (``*``: all)
     robots: str = "*"
-    #: updates kept in memory for ``since`` queries
+    #: updates kept in memory for ``since`` queries (and in the store after compaction)
     history: int = Field(100_000, ge=1)
+    #: fold old updates into the stored base every this many revisions (0: never)
+    compact_every: int = Field(10_000, ge=0)
 
 
 def _in_footprint(graph: SceneGraph, node_id: str, xy: tuple[float, float]) -> bool:
@@ -173,6 +177,8 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
                 self.store.initialise(self.wm)
         self.wm.fleet = s.fleet
         self.confirmer = Confirmer(p.confirmation())
+        self.store_errors = self.updates_dropped = 0
+        self._compacted = self.wm.revision  # revision of the last compaction (or start)
         self._index: tuple[int, WorldIndex] | None = None
         self.rejected: Counter[str] = Counter()
         self.delta_key, self.notify_key = wk.delta, wk.notify
@@ -227,7 +233,7 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
             self.rejected["duplicate_message"] += 1
             self.set_metric("duplicate_messages", self.rejected["duplicate_message"])
             return
-        p = self.params
+        p, s = self.params, self.settings
         reports = [r for r in msg.changes if r.confidence >= p.min_confidence]
         res = associate(reports, self.index(), source=source, stamp=msg.stamp,
                         robots=self.robot_boxes(source, msg.stamp), params=p.association())
@@ -252,14 +258,23 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
                 self.log.debug("rejected %s %s: %s", e.kind.value, e.object_id, u.detail)
                 continue
             self._carry_index(before, u)
-            if self.store is not None:
-                self.store.append(u)  # durable before anyone hears of it
+            if self.store is not None and not self._stored(u):  # durable before announced
+                break
             updates.append(u)
             notes += notifications_for(e, self.wm.graph, u.revision, p.pallet_area)
             self.log.info("rev %d: %s", u.revision, e.describe())
         self.last_stamp[source] = msg.stamp
         if self.store is not None:
-            self.store.note_robot(source, msg.stamp)
+            try:
+                self.store.note_robot(source, msg.stamp)
+            except Exception as e:  # only the duplicate filter across restarts misses it
+                self._count_store_error(e, f"{source}'s stamp not stored", always=False)
+        if updates and self.store is not None and s.compact_every > 0 \
+                and self.wm.revision - self._compacted >= s.compact_every:
+            try:
+                self._compacted = self.store.compact(keep=s.history)
+            except Exception as e:  # the updates are stored: compaction can wait
+                self._count_store_error(e, "compaction failed", always=False)
         if updates:
             self.publish(self.delta_key, WorldModelDelta(
                 fleet=self.wm.fleet, from_revision=updates[0].revision - 1,
@@ -270,6 +285,38 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         self.set_metric("confirmed", sum(1 for _ in confirmed))
         for reason, n in self.rejected.items():
             self.set_metric(f"rejected_{reason}", n)
+
+    def _stored(self, u: WorldModelUpdate) -> bool:
+        """Write ``u`` to the store. If that fails (disk full, I/O error) the planner goes
+        back to what a restart would give -- the stored model, fresh confirmation tracks --
+        so ``u`` is neither announced nor built on (a later update that did get written
+        would leave a hole in the stored revisions, and the next start would fail), and the
+        change is confirmed again from the robots' next reports."""
+        assert self.store is not None
+        try:
+            self.store.append(u)
+            return True
+        except Exception as e:
+            self._count_store_error(e, f"update {u.revision} dropped", always=True)
+        self.updates_dropped += 1
+        self.set_metric("updates_dropped", self.updates_dropped)
+        # SQLite rolled the failed commit back (reopening could fail too: it writes)
+        self.wm = self.store.load(history=self.settings.history,
+                                  move_tolerance=self.params.move_tolerance)
+        self.wm.fleet = self.settings.fleet
+        self._index = None
+        self.confirmer = Confirmer(self.params.confirmation())
+        self.set_metric("revision", self.wm.revision)
+        return False
+
+    def _count_store_error(self, e: Exception, what: str, *, always: bool) -> None:
+        """Count (metric ``store_errors``) and log; ``always=False``: logged the first time
+        only (a robot's stamp fails on every message while the disk is full)."""
+        self.store_errors += 1
+        self.set_metric("store_errors", self.store_errors)
+        if always or self.store_errors == 1:
+            self.log.error("World Model store write failed (%s: %s): %s", type(e).__name__,
+                           e, what)
 
     def on_state(self, query: zenoh.Query) -> WorldModelState | WorldModelDelta:
         since = query.parameters.get("since") if query.parameters is not None else None

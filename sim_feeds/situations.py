@@ -9,10 +9,12 @@ driven through the situation scene as the live pipeline would see it (:func:`dri
   cycle runs on it (``compare_maps`` + ``cluster_changes`` at the default
   :class:`ComparisonParams` and the set's search region, stamp = sensor time), as the
   comparator and clusterer services do;
-* each cycle's reports go to :func:`associate` with the World Model's current index (and the
-  other robot's box at that stamp: the World Model knows robot poses), then to a
-  :class:`Confirmer`; confirmed events are applied with :meth:`WorldModel.accept` and turned
-  into operator notifications with :func:`notifications_for`, as the worldmodel service does.
+* each cycle's reports go to :func:`associate` with the World Model's current index and the
+  other robots' boxes over the planner's robot trail (their poses up to that stamp, as the
+  worldmodel service keeps them from ``pose`` messages), then to a :class:`Confirmer`;
+  confirmed events are applied with :meth:`WorldModel.accept` and turned into operator
+  notifications with :func:`notifications_for`, as the worldmodel service does
+  (:class:`Planner`).
 
 The World Model starts as :func:`~.world_model.world_model_of` the base scene (same ids).
 What should come out is derived from the pair's ground truth (:func:`expectation_of`), and
@@ -34,7 +36,7 @@ import json
 import time
 import zlib
 from collections import Counter
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -46,7 +48,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from octodiff.common.association import WorldIndex, associate
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_detection import cluster_changes, compare_maps
-from octodiff.common.change_report import ComparisonParams, ChangeReport
+from octodiff.common.change_report import ChangeReport, ComparisonParams
 from octodiff.common.confirmation import Confirmer
 from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.regions import SearchRegion
@@ -58,7 +60,7 @@ from octodiff.common.worldmodel_messages import (
     WorldModelUpdate,
 )
 from octodiff.services.worldmodel import WorldModelParams, notifications_for
-from octodiff.sim_feeds.camera import NoiseConfig, PoseErrorConfig, render_sequence
+from octodiff.sim_feeds.camera import Frame, NoiseConfig, PoseErrorConfig, render_sequence
 from octodiff.sim_feeds.scenarios import (
     PairSpec,
     ScenarioSet,
@@ -70,7 +72,8 @@ from octodiff.sim_feeds.scene import ObjectKind, Scene
 from octodiff.sim_feeds.world_model import world_model_of
 
 __all__ = ["Expectation", "SituationConfig", "SituationResult", "SituationRun", "drive",
-           "expectation_of", "judge", "markdown_table", "model_map", "run_situations"]
+           "expectation_of", "judge", "markdown_table", "model_map", "Planner", "robot_boxes",
+           "run_situations"]
 
 F64 = npt.NDArray[np.float64]
 ProgressFn = Callable[[str], None]
@@ -78,6 +81,8 @@ ROBOT = "robot1"
 MAP_CACHE_VERSION = 1
 #: what a new object's evidence may be off its truth box by (cluster of its visible skin), m
 NEW_OBJECT_MARGIN = 0.15
+#: period of the other robots' pose messages the planner keeps, s
+POSE_STEP = 0.5
 
 
 class SituationConfig(BaseModel):
@@ -173,24 +178,25 @@ def expectation_of(sset: ScenarioSet, pair: PairSpec, pallet_area: float = 0.2,
         exc = next(e for e in changed if e.id == oid and e.status is Status.EXCEEDING)
         d = _centre(exc.boxes[0]) - _centre(mis.boxes[0])
         kind = mis.kind
-        notes = (("pallet_out_of_area",) if kind == "pallet"
-                 and float(np.hypot(d[0], d[1])) > pallet_area else ())
+        said: tuple[str, ...] = (("pallet_out_of_area",) if kind == "pallet"
+                                 and float(np.hypot(d[0], d[1])) > pallet_area else ())
         if kind == "rack":
-            notes = ("rack_nudged",)
-        return Expectation(EventKind.MOVED, oid, delta=d, notifications=notes)
+            said = ("rack_nudged",)
+        return Expectation(EventKind.MOVED, oid, delta=d, notifications=said)
     e = changed[0]
     if e.status is Status.MISSING:
         if e.kind == "content":
             return Expectation(EventKind.EMPTIED, e.id.split("#", 1)[0])
-        notes = (f"{e.kind}_missing",) if e.kind in ("pallet", "rack") else ()
-        return Expectation(EventKind.MISSING, e.id, notifications=notes)
+        gone = (f"{e.kind}_missing",) if e.kind in ("pallet", "rack") else ()
+        return Expectation(EventKind.MISSING, e.id, notifications=gone)
     lo, hi = (np.asarray(e.boxes[0][:3]), np.asarray(e.boxes[0][3:]))
     if e.kind == "box":
         return Expectation(EventKind.EXTRA, parent=_rack_of(target, e.id), box=(lo, hi))
-    notes = ()
+    notes: tuple[str, ...] = ()
     if wm is not None:
+        c = (lo + hi) / 2
         probe = ObjectEvent(kind=EventKind.OBSTACLE, name="obstacle",
-                            center=tuple(float(v) for v in (lo + hi) / 2))  # type: ignore[arg-type]
+                            center=(float(c[0]), float(c[1]), float(c[2])))
         notes = tuple(n.kind for n in notifications_for(probe, wm.graph, None, pallet_area))
     return Expectation(EventKind.OBSTACLE, box=(lo, hi), notifications=notes)
 
@@ -201,7 +207,7 @@ def expectation_of(sset: ScenarioSet, pair: PairSpec, pallet_area: float = 0.2,
 
 
 def _frames(scene: Scene, sensor: SensorSpec, cfg: SituationConfig, n: int, name: str
-            ) -> Any:
+            ) -> Iterator[Frame]:
     traj = sensor.make(scene)
     duration = float(traj.duration)
     return render_sequence(scene, traj, cfg.intrinsics_obj(), cfg.noise_for(name),
@@ -256,29 +262,78 @@ def _overlaps(r: ChangeReport, lo: F64, hi: F64) -> bool:
     return bool(np.all(np.minimum(b, hi) > np.maximum(a, lo)))
 
 
+class Planner:
+    """The worldmodel service's handling of one robot's ``changes`` (association,
+    confirmation, merge rule, notifications), without the transport; results go to ``run``."""
+
+    def __init__(self, wm: WorldModel, run: SituationRun,
+                 params: WorldModelParams | None = None) -> None:
+        self.wm, self.run = wm, run
+        self.params = params or WorldModelParams()
+        self.confirmer = Confirmer(self.params.confirmation())
+        self._index: tuple[int, WorldIndex] | None = None
+
+    def index(self) -> WorldIndex:
+        if self._index is None or self._index[0] != self.wm.revision:
+            self._index = (self.wm.revision, WorldIndex.of(self.wm.graph))
+        return self._index[1]
+
+    def cycle(self, reports: Sequence[ChangeReport], stamp: float,
+              robots: dict[str, tuple[F64, F64]] | None = None) -> None:
+        p, out = self.params, self.run
+        res = associate([r for r in reports if r.confidence >= p.min_confidence],
+                        self.index(), source=ROBOT, stamp=stamp, robots=robots,
+                        params=p.association())
+        for e in res.events:
+            out.observed.setdefault(e.object_id or f"new {e.name}", Counter())[e.kind.value] += 1
+        confirmed = self.confirmer.observe(ROBOT, stamp, res.events)
+        confirmed.sort(key=lambda e: (e.last_seen, e.sources, e.kind.value, e.object_id or ""))
+        for e in confirmed:
+            if e.kind is EventKind.PERSON:
+                out.notifications += notifications_for(e, self.wm.graph, None, p.pallet_area)
+                out.rejected["person"] += 1
+                continue
+            u = self.wm.accept(e, stamp=stamp)
+            if isinstance(u, Rejection):
+                out.rejected[u.reason] += 1
+                continue
+            out.updates.append(u)
+            out.notifications += notifications_for(e, self.wm.graph, u.revision, p.pallet_area)
+
+
+def robot_boxes(scene: Scene, t: float, trail: float = 10.0
+                ) -> dict[str, tuple[F64, F64]]:
+    """Boxes of the scene's moving robots over their last ``trail`` seconds up to ``t``, one
+    every ``POSE_STEP`` s: what the worldmodel service knows from their ``pose`` messages
+    (a robot leaves a trail of cells in a map, not just its box at one time)."""
+    out = {}
+    stamps = np.arange(t, max(t - trail, 0.0) - 1e-9, -POSE_STEP)
+    for o in scene.objects:
+        if o.kind is ObjectKind.ROBOT and scene.is_dynamic(o.id):
+            b = np.asarray([object_box(scene, o.id, float(s)) for s in stamps], np.float64)
+            out[o.id] = (b[:, :3], b[:, 3:])
+    return out
+
+
 def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
           cfg: SituationConfig, search_region: Sequence[float] | None = None,
           watch: tuple[F64, F64] | None = None, name: str | None = None,
-          params: WorldModelParams | None = None) -> SituationRun:
+          params: WorldModelParams | None = None,
+          on_cycle: Callable[[float, list[ChangeReport]], None] | None = None
+          ) -> SituationRun:
     """Drive ``sensor`` through ``scene`` against ``model``, updating ``wm`` (see the module
-    docstring). ``watch``: a world box whose overlapping reports are counted as evidence."""
-    wp = params or WorldModelParams()
+    docstring). ``watch``: a world box whose overlapping reports are counted as evidence;
+    ``on_cycle(stamp, reports)`` sees every cycle's reports."""
     cp = ComparisonParams(search_region=None if search_region is None
                           else SearchRegion.model_validate(list(search_region)))
-    confirmer = Confirmer(wp.confirmation())
-    ap = wp.association()
-    robots = [o.id for o in scene.objects
-              if o.kind is ObjectKind.ROBOT and scene.is_dynamic(o.id)]
-    live = OccupancyMap(cfg.resolution)
     out = SituationRun()
-    index: tuple[int, WorldIndex] | None = None
-    frames = _frames(scene, sensor, cfg, cfg.frames, name or scene.name)
+    planner = Planner(wm, out, params)
+    live = OccupancyMap(cfg.resolution)
     t0 = time.perf_counter()
-    for f in frames:
+    for f in _frames(scene, sensor, cfg, cfg.frames, name or scene.name):
         live.insert_depth_image(f.depth, f.intrinsics, f.believed_pose,
                                 max_range=cfg.max_range, fast=True)
-        last = f.index == cfg.frames - 1
-        if (f.index + 1) % cfg.cycle_frames and not last:
+        if (f.index + 1) % cfg.cycle_frames and f.index != cfg.frames - 1:
             continue
         t1 = time.perf_counter()
         out.render_s += t1 - t0
@@ -288,29 +343,10 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
         out.reports_max = max(out.reports_max, len(reports))
         if watch is not None and any(_overlaps(r, *watch) for r in reports):
             out.evidence_cycles += 1
-        if index is None or index[0] != wm.revision:
-            index = (wm.revision, WorldIndex.of(wm.graph))
-        known = {}
-        for rid in robots:  # the World Model knows where the other robots are
-            b = np.asarray(object_box(scene, rid, f.stamp), np.float64)
-            known[rid] = (b[:3], b[3:])
-        res = associate(reports, index[1], source=ROBOT, stamp=f.stamp, robots=known,
-                        params=ap)
-        for e in res.events:
-            out.observed.setdefault(e.object_id or f"new {e.name}", Counter())[e.kind.value] += 1
-        confirmed = confirmer.observe(ROBOT, f.stamp, res.events)
-        confirmed.sort(key=lambda e: (e.last_seen, e.sources, e.kind.value, e.object_id or ""))
-        for e in confirmed:
-            if e.kind is EventKind.PERSON:
-                out.notifications += notifications_for(e, wm.graph, None, wp.pallet_area)
-                out.rejected["person"] += 1
-                continue
-            u = wm.accept(e, stamp=f.stamp)
-            if isinstance(u, Rejection):
-                out.rejected[u.reason] += 1
-                continue
-            out.updates.append(u)
-            out.notifications += notifications_for(e, wm.graph, u.revision, wp.pallet_area)
+        if on_cycle is not None:
+            on_cycle(f.stamp, reports)
+        planner.cycle(reports, f.stamp,
+                      robot_boxes(scene, f.stamp, planner.params.robot_trail_seconds))
         t0 = time.perf_counter()
         out.compare_s += t0 - t1
     out.render_s += time.perf_counter() - t0
@@ -385,8 +421,10 @@ class SituationResult:
 
 
 def judge(name: str, exp: Expectation, run: SituationRun, resolution: float,
-          min_thickness_cells: float, seconds: float = 0.0) -> SituationResult:
-    """Compare the accepted updates with the expectation (module docstring)."""
+          cp: ComparisonParams | None = None, seconds: float = 0.0) -> SituationResult:
+    """Compare the accepted updates with the expectation (module docstring); a miss says
+    what the pipeline made of the object, and a move of about a cell why it is not seen."""
+    cp = cp or ComparisonParams()
     events = [u.event for u in run.updates if u.event is not None]
     hit = next((e for e in events if matches(exp, e, resolution)), None)
     false = [e for e in events if e is not hit]
@@ -398,19 +436,22 @@ def judge(name: str, exp: Expectation, run: SituationRun, resolution: float,
         verdict = "correct" if notified else "partly: no " + ", ".join(
             k for k in exp.notifications if k not in kinds)
     else:
-        seen = run.observed.get(exp.object_id or "", Counter()) if exp.object_id else None
-        if run.evidence_cycles == 0:
+        seen = run.observed.get(exp.object_id or "", Counter())
+        shift = None if exp.delta is None else float(np.linalg.norm(exp.delta))
+        w, thick = cp.ratio_window, cp.min_thickness_for("map")
+        if shift is not None and shift <= (w + 1) * resolution:
+            # a surface displaced by about a cell: the window excuses one cell, and what is
+            # left of a thin surface is a sheet the thickness filter drops
+            why = (f"a {shift * 100:.1f} cm move shifts each surface by "
+                   f"{shift / resolution:.1f} cells: the comparison's +-{w}-cell ratio "
+                   f"window and {thick:g}-cell min thickness take that for misregistration")
+        elif run.evidence_cycles == 0:
             why = "not detected: no change report on it in any cycle"
-            if exp.delta is not None and float(np.linalg.norm(exp.delta)) < (
-                    min_thickness_cells * resolution):
-                why = (f"not detected: a {np.linalg.norm(exp.delta) * 100:.1f} cm shift is "
-                       f"below the detector's min thickness ({min_thickness_cells:g} cells "
-                       f"= {min_thickness_cells * resolution * 100:.1f} cm)")
         elif seen:
             why = "seen as " + ", ".join(f"{k} x{n}" for k, n in sorted(seen.items())) + \
-                  ", not confirmed as expected"
+                  ", never confirmed as expected"
         else:
-            why = f"reports on it in {run.evidence_cycles} cycles, not associated with it"
+            why = f"reports on it in {run.evidence_cycles} cycles, none associated with it"
         verdict = "missed: " + why
     if false:
         verdict += f"; {len(false)} false update" + ("s" if len(false) > 1 else "")
@@ -430,7 +471,8 @@ def _watch_box(pair: PairSpec, exp: Expectation) -> tuple[F64, F64] | None:
 
 
 def run_situations(sset: ScenarioSet, cfg: SituationConfig, cache_dir: Path,
-                   only: Sequence[str] | None = None, progress: ProgressFn | None = None
+                   only: Sequence[str] | None = None, progress: ProgressFn | None = None,
+                   on_cycle: Callable[[str, float, list[ChangeReport]], None] | None = None
                    ) -> list[SituationResult]:
     """Drive and judge every situation of ``sset`` (or those in ``only``)."""
     say = progress or (lambda s: None)
@@ -443,7 +485,6 @@ def run_situations(sset: ScenarioSet, cfg: SituationConfig, cache_dir: Path,
                              f"{', '.join(str(k) for k in known)}")
         pairs = [p for p in pairs if p.situation in only]
     wp = WorldModelParams()
-    thick = ComparisonParams().min_thickness_for("map")
     out: list[SituationResult] = []
     for p in pairs:
         t0 = time.perf_counter()
@@ -455,9 +496,11 @@ def run_situations(sset: ScenarioSet, cfg: SituationConfig, cache_dir: Path,
                         move_tolerance=wp.move_tolerance)
         exp = expectation_of(sset, p, wp.pallet_area, wm)
         say(f"{name}: driving")
+        hook = None if on_cycle is None else (
+            lambda t, reps, n=name: on_cycle(n, t, reps))
         run = drive(model, sset.scenes[p.target], sensor, wm, cfg, sset.search_region,
-                    _watch_box(p, exp), p.target, wp)
-        res = judge(name, exp, run, cfg.resolution, thick, time.perf_counter() - t0)
+                    _watch_box(p, exp), p.target, wp, hook)
+        res = judge(name, exp, run, cfg.resolution, seconds=time.perf_counter() - t0)
         res.model_cached = cached
         out.append(res)
     return out

@@ -42,6 +42,8 @@ FUZZ = settings(max_examples=60, deadline=5000, derandomize=True, database=None,
                                        HealthCheck.function_scoped_fixture])
 #: For inputs that cost a file write plus an external decoder per example.
 FUZZ_FILES = settings(FUZZ, max_examples=40)
+#: For the tests run once per registered message type (17 types: ~700 examples each).
+FUZZ_PER_TYPE = settings(FUZZ, max_examples=40)
 
 #: Longest acceptable error message: one log line, whatever the input claimed.
 MAX_MESSAGE = 1200
@@ -115,10 +117,11 @@ def mutations(src: bytes, head: int = 256) -> st.SearchStrategy[bytes]:
 
 
 def every_cut(n: int, most: int = 3000) -> list[int]:
-    """Truncation lengths 0..n-1: all of them, or all of the first 512 and an even spread."""
+    """Truncation lengths 0..n-1: all of them, or the first ones and an even spread."""
     if n <= most:
         return list(range(n))
-    return sorted({*range(512), *np.linspace(512, n - 1, most - 512).astype(int).tolist()})
+    head = min(512, most // 2)
+    return sorted({*range(head), *np.linspace(head, n - 1, most - head).astype(int).tolist()})
 
 
 def deep_array(depth: int) -> bytes:

@@ -1,12 +1,14 @@
 """Faults on real processes and sessions: the router killed and restarted while a robot
 keeps reporting (its clusterer's outbox holds the reports, bounded, and delivers them when
 the planner is reachable again; duplicates are harmless); the whole robot pipeline under
-`octodiff up` with each service SIGKILLed in turn while frames stream in."""
+`octodiff up` with each service SIGKILLed in turn while frames stream in; the planner's store
+refusing writes (a full disk) and coming back."""
 
 from __future__ import annotations
 
 import os
 import queue
+import resource
 import signal
 import subprocess
 import sys
@@ -24,6 +26,7 @@ from netutil import free_port
 
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_messages import ChangeReports, InconsistentCellsMessage
+from octodiff.common.change_report import ChangeKind, ChangeReport
 from octodiff.common.codec import ZENOH_ENCODING, decode, encode
 from octodiff.common.keys import RobotKeys, WorldModelKeys
 from octodiff.common.map_messages import MapSnapshot
@@ -192,7 +195,8 @@ class FrameStream:
 
     def stop(self) -> None:
         self._stop.set()
-        self._thread.join(10)
+        if self._thread.is_alive():
+            self._thread.join(10)
 
     def last_sent(self) -> float:
         with self._lock:
@@ -251,6 +255,12 @@ def restarted(s: zenoh.Session, fleet: str, name: str, old_pid: int) -> ServiceS
     status answers already while it starts)."""
     st = statuses(s, fleet).get(name)
     return st if st is not None and st.pid != old_pid and st.state == "running" else None
+
+
+def metric(s: zenoh.Session, fleet: str, service: str, name: str) -> float:
+    """A metric of ``service``'s status (0 if unset; -1 while it does not answer)."""
+    st = statuses(s, fleet).get(service)
+    return -1.0 if st is None else st.metrics.get(name, 0.0)
 
 
 def map_full(s: zenoh.Session, rk: RobotKeys) -> MapSnapshot | None:
@@ -366,12 +376,16 @@ def test_pipeline_under_up_survives_each_service_killed_in_turn(tmp_path: Path) 
                 assert snap1.seq >= snap0.seq, (snap0.seq, snap1.seq)
             wait_for(lambda s=sent: newest_report() > s, 30,  # type: ignore[misc]
                      f"changes from frames sent after the {name} restart")
+            if snap0 is not None:  # the comparator saw the new run as a gap and re-synced
+                assert metric(hub, fleet, "comparator", "delta_gaps") >= 1
         # the clusterer held reports while the planner was down and delivered them
-        clus = wait_for(lambda: statuses(hub, fleet).get("clusterer"), 10, "clusterer status")
-        assert clus.metrics.get("outbox_late", 0) >= 1, clus.metrics
+        wait_for(lambda: metric(hub, fleet, "clusterer", "outbox_late") >= 1, 10,
+                 "reports held while the planner was down delivered")
         stream.stop()
         since = wait_for(lambda: (lambda x: x if isinstance(x, WorldModelDelta) else None)(
             state_reply(hub, f"{wk.state}?since=0")), 10, "the planner's history")
+        final = state_reply(hub, wk.state)
+        assert isinstance(final, WorldModelState)
     finally:
         stream.stop()
         watching.set()
@@ -387,10 +401,11 @@ def test_pipeline_under_up_survives_each_service_killed_in_turn(tmp_path: Path) 
             except subprocess.TimeoutExpired:
                 up.kill()
                 up.wait(5)
-        for pid in pids_seen:  # nothing of ours outlives the test
+        for pid in pids_seen:  # nothing of ours outlives the test (and nothing else is hit)
             try:
-                os.kill(pid, signal.SIGKILL)
-            except ProcessLookupError:
+                if b"octodiff.services.runner" in Path(f"/proc/{pid}/cmdline").read_bytes():
+                    os.kill(pid, signal.SIGKILL)
+            except (FileNotFoundError, ProcessLookupError):
                 pass
         hub.close()
     text = log_file.read_text(errors="replace")
@@ -405,7 +420,115 @@ def test_pipeline_under_up_survives_each_service_killed_in_turn(tmp_path: Path) 
             acked[u.revision] = u
     assert acked, "no update acknowledged"
     assert revisions == sorted(revisions), revisions  # never backwards
+    assert final.revision == since.to_revision >= max(acked)
     history = {u.revision: u for u in since.updates}
     assert sorted(history) == list(range(1, since.to_revision + 1))
+    nodes = {n.id: n for n in final.nodes}
     for rev, u in acked.items():  # every acknowledged update survived, as announced
         assert history.get(rev) == u, rev
+        for n in u.nodes:
+            assert nodes[n.id].revision >= rev, (rev, n.id)
+
+
+# --------------------------------------------------------------------------------------------
+# The planner's store stops taking writes (a full disk)
+# --------------------------------------------------------------------------------------------
+
+
+def missing_report(oid: str) -> ChangeReport:
+    """One cluster filling box ``oid``'s world box, reported missing."""
+    b = G.world_box(oid)
+    assert b is not None
+    lo, hi = b
+    return ChangeReport(kind=ChangeKind.MISSING, center=tuple((lo + hi) / 2),
+                        volume=float(np.prod(hi - lo)), bbox_min=tuple(lo), bbox_max=tuple(hi),
+                        cells=20, confidence=0.9)
+
+
+def test_planner_store_write_failure_drops_the_update_and_recovers(tmp_path: Path) -> None:
+    """While no file of the planner can grow (its file size limit lowered under it: what a
+    full disk does to SQLite), an update it could not store is neither announced nor kept,
+    and it keeps answering; once writes work again the change is confirmed anew and stored,
+    and a restart recovers exactly what was announced."""
+    fleet = "f" + uuid.uuid4().hex[:8]
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    wm_file, store = tmp_path / "wm.json", tmp_path / "wm.sqlite"
+    G.save(wm_file)
+    boxes = sorted(n.id for n in G.of_name("box"))
+    cmd = [str(OCTODIFF), "run", "worldmodel", "--fleet", fleet, "--mode", "peer",
+           "--connect", ep, "--no-multicast", "--set", f"worldmodel_file={wm_file}",
+           "--set", f"store={store}", "--param", "min_observations=2",
+           "--param", "min_seconds=0"]
+    wk = WorldModelKeys(fleet)
+    hub = zenoh.open(zenoh_config(mode="peer", listen=[ep], multicast_scouting=False))
+    cb = CallbackThreads()
+    deltas_q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+    sub = cb.declare(hub.declare_subscriber, wk.delta,
+                     lambda smp: deltas_q.put(smp.payload.to_bytes()))
+    changes_key = RobotKeys(fleet, "r1").changes
+    t = [10.0]
+
+    def cycle(oid: str) -> None:
+        t[0] += 0.5
+        hub.put(changes_key, encode(ChangeReports.of([missing_report(oid)], stamp=t[0],
+                                                     source="r1")), encoding=ENC)
+
+    def node_state(oid: str) -> str:
+        st = state(hub, fleet)
+        return next(n.state for n in st.nodes if n.id == oid)
+
+    errs: list[bytes] = []
+    proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        wait_for(lambda: revision(hub, fleet) == 0, 20, "planner up")
+        for oid in boxes[:2]:
+            cycle(oid)
+            cycle(oid)
+        wait_for(lambda: revision(hub, fleet) == 2, 10, "two removals")
+        # no write at any offset past the first byte succeeds any more (SIGXFSZ: Python
+        # ignores it, so writes fail with EFBIG)
+        resource.prlimit(proc.pid, resource.RLIMIT_FSIZE, (1, resource.RLIM_INFINITY))
+        for _ in range(3):
+            cycle(boxes[2])
+        wait_for(lambda: metric(hub, fleet, "worldmodel", "updates_dropped") >= 1, 10,
+                 "an update dropped")
+        assert revision(hub, fleet) == 2 and node_state(boxes[2]) == "present"
+        assert metric(hub, fleet, "worldmodel", "store_errors") >= 1
+        resource.prlimit(proc.pid, resource.RLIMIT_FSIZE,
+                         (resource.RLIM_INFINITY, resource.RLIM_INFINITY))  # space again
+
+        def removed_again() -> bool:
+            cycle(boxes[2])
+            time.sleep(0.2)
+            return revision(hub, fleet) == 3
+
+        wait_for(removed_again, 15, "the removal confirmed anew and stored")
+        assert node_state(boxes[2]) == "removed"
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(5)
+        errs.append(proc.stderr.read() if proc.stderr else b"")
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+        wait_for(lambda: revision(hub, fleet) == 3, 20, "recovered at revision 3")
+        since = state_reply(hub, f"{wk.state}?since=0")
+        assert isinstance(since, WorldModelDelta)
+    finally:
+        sub.undeclare()
+        cb.join()
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(5)
+        hub.close()
+    errs.append(proc.stderr.read() if proc.stderr else b"")
+    text = b"".join(errs).decode(errors="replace")
+    assert proc.returncode == 0 and "Traceback" not in text, text
+    assert "store write failed" in text and "update 3 dropped" in text, text
+    acked: dict[int, WorldModelUpdate] = {}
+    while not deltas_q.empty():
+        for u in decode(deltas_q.get_nowait(), WorldModelDelta).updates:
+            acked[u.revision] = u
+    assert sorted(acked) == [1, 2, 3]  # revision 3 announced once: the stored one
+    assert {u.revision: u for u in since.updates} == acked

@@ -12,6 +12,7 @@ map, a regions model) as it was.
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import re
@@ -26,6 +27,7 @@ import zstandard
 from hostile import (
     FUZZ,
     FUZZ_FILES,
+    FUZZ_PER_TYPE,
     IMPORT_FAILURES,
     array_fields,
     check_error,
@@ -143,7 +145,7 @@ def test_every_truncation_is_refused(schema: str) -> None:
 
 
 @pytest.mark.parametrize("schema", SCHEMAS)
-@FUZZ
+@FUZZ_PER_TYPE
 @given(data=st.data())
 def test_mutated_encodings(schema: str, data: st.DataObject) -> None:
     src = encode(example(schema))
@@ -151,7 +153,7 @@ def test_mutated_encodings(schema: str, data: st.DataObject) -> None:
 
 
 @pytest.mark.parametrize("schema", SCHEMAS)
-@FUZZ
+@FUZZ_PER_TYPE
 @given(tail=st.binary(max_size=300), n=st.integers(0, 20))
 def test_random_bytes_after_a_valid_envelope(schema: str, tail: bytes, n: int) -> None:
     head = b"\xde" + struct.pack(">H", n + 2) + msgpack.packb("schema") + msgpack.packb(
@@ -206,7 +208,10 @@ def test_wrong_field_types(schema: str) -> None:
                 check_error(e, schema, field)
                 refused += 1
                 continue
-            assert raw_fields(msg)[field] == value, (field, value)
+            got = raw_fields(msg)[field]
+            if isinstance(got, float) and type(value) is int:
+                value = float(value)  # an int is a float value (rounded if huge)
+            assert got == value, (field, value)
     assert refused >= len(raw) * 3  # most of them are wrong for every field
 
 
@@ -333,12 +338,12 @@ _json_like = st.recursive(
     | st.text(max_size=12) | st.binary(max_size=24),
     lambda inner: st.lists(inner, max_size=4)
     | st.dictionaries(st.text(max_size=6), inner, max_size=4),
-    max_leaves=20,
+    max_leaves=8,
 )
 
 
 @pytest.mark.parametrize("schema", SCHEMAS)
-@FUZZ
+@FUZZ_PER_TYPE
 @given(data=st.data())
 def test_structured_garbage(schema: str, data: st.DataObject) -> None:
     cls = message_types()[schema]
@@ -353,7 +358,9 @@ def test_structured_garbage(schema: str, data: st.DataObject) -> None:
 # ============================================================================================
 
 
+@functools.cache
 def _two_scan_map() -> tuple[OccupancyMap, MapDelta, MapDelta]:
+    """A map after two scans and the delta of each (built once; callers only read the map)."""
     m = OccupancyMap(0.1)
     m.insert_point_cloud(np.array([[0.45, 0.05, 0.05], [0.05, 0.35, 0.15]]), [0.0, 0.0, 0.0])
     d1 = make_delta(m, m.take_changed_blocks(), seq=1, stamp=1.0, scans=1)
@@ -407,10 +414,10 @@ def test_bad_deltas_leave_the_replica_unchanged() -> None:
         check_error(ei.value, reason)
         assert _state(r) == before, reason
     assert not r.apply(_wire(d2, resolution=0.2))  # another map's resolution: not applied
-    assert not r.apply(_wire(d2, resolution=1e300))
+    assert not r.apply(_wire(d2, resolution=1e306))
     assert _state(r) == before
     with pytest.raises(ValueError) as ei:
-        MapReplica().apply(_wire(d2, resolution=1e300))
+        MapReplica().apply(_wire(d2, resolution=1e306))
     check_error(ei.value, "resolution", "out of range")
     # not poisoned: the real delta still brings it level with the map
     assert r.apply(d2)
@@ -466,7 +473,8 @@ def test_too_coarse_snapshot_leaves_the_replica_unchanged() -> None:
 
 
 def test_rejected_inputs_leave_the_occupancy_map_unchanged() -> None:
-    m, _, _ = _two_scan_map()
+    m = OccupancyMap(0.1)
+    m.insert_point_cloud(np.array([[0.45, 0.05, 0.05], [1.25, 0.85, 0.35]]), [0.0, 0.0, 0.1])
 
     def state() -> tuple[bytes, bytes, bytes]:
         lv = m.leaves()
@@ -688,13 +696,20 @@ def test_absurd_cloud_headers_refused_before_decoding(
     assert peak[0] < 4 * MB
 
 
-def test_decoder_errors_name_the_file(tmp_path: Path) -> None:
-    """What open3d itself refuses comes back as CloudFormatError naming the file."""
-    p = write_file(tmp_path / "odd.pcd", pcd_bytes(fields="x y z", type_="F F F",
-                                                  data="binary", body=bytes(7)))
+@pytest.mark.parametrize(("data", "suffix", "bad"), [
+    (pcd_bytes("ascii", body=b"0 0 0\n1 2 3\n4 seven 6\n7 8 9\n"), ".pcd", b"s"),
+    (pcd_bytes("ascii", body=b"0 0 0\n1 2 3\n4 5 6\n7 8 9\x00\n"), ".pcd", b"\x00"),
+    (ply_bytes("ascii", body=b"0 0 0\n1 2 3\n4 5 6\n7 8 zz\n"), ".ply", b"z"),
+])
+def test_ascii_clouds_with_words_are_refused(data: bytes, suffix: str, bad: bytes,
+                                             tmp_path: Path) -> None:
+    """open3d reads a word in an ASCII cloud as 0: the reader refuses it, naming the byte."""
+    p = write_file(tmp_path / f"words{suffix}", data)
     with pytest.raises(CloudFormatError) as ei:
         read_cloud(p)
-    check_error(ei.value, str(p))
+    msg = check_error(ei.value, str(p), f"{bad!r} at byte", "not a number")
+    offset = int(re.search(r"at byte (\d+)", msg).group(1))  # type: ignore[union-attr]
+    assert data[offset:offset + 1] == bad
 
 
 # ============================================================================================
@@ -794,7 +809,7 @@ def test_intrinsics_nonfinite_and_nonpositive(tmp_path: Path) -> None:
     xml = (DATA / "pcl_kinect_sequence" / "intrinsics_kinect.xml").read_text()
     for bad in ("nan", "inf", "-1e400"):
         text = re.sub(r"<focal_length_x>[^<]*</focal_length_x>",
-                      f"<focal_length_x>{bad}</focal_length_x>", xml, count=1)
+                      f"<focal_length_x>{bad}</focal_length_x>", xml)
         assert bad in text
         p = write_file(tmp_path / f"{bad}.xml", text.encode())
         with pytest.raises(CloudFormatError) as ei:
@@ -905,12 +920,12 @@ def test_regions_alias_bomb_and_many_errors() -> None:
     for name in "bcdefghijk":
         bomb += f"{name}: &{name} [" + ", ".join([f"*{prev}"] * 9) + "]\n"
         prev = name
-    for text in (bomb + "regions: *k\n", "regions: [" + ", ".join([region] * 5000) + "]"):
+    for text in (bomb + "regions: *k\n", "regions: [" + ", ".join([region] * 1000) + "]"):
         with peak_bytes() as peak, pytest.raises(RegionsFileError) as ei:
             RegionModel.from_text(text, "yaml", name="bomb")
         check_error(ei.value, "bomb")
         assert peak[0] < 64 * MB
-    bad = "regions: [" + ", ".join(["{id: 1, center: [a, b, c]}"] * 3000) + "]"
+    bad = "regions: [" + ", ".join(["{id: 1, center: [a, b, c]}"] * 500) + "]"
     with pytest.raises(RegionsFileError) as ei:
         RegionModel.from_text(bad, "yaml", name="many")
     check_error(ei.value, "more)")

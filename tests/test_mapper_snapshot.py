@@ -155,8 +155,7 @@ def test_corrupt_or_mismatched_snapshot_is_moved_aside(hub: tuple[zenoh.Session,
     other.save(tmp_path / "other.ot")
     cases["resolution"] = (tmp_path / "other.ot").read_bytes()
     for what, data in cases.items():
-        for old in tmp_path.glob("r1.ot.corrupt-*"):
-            old.unlink()
+        earlier = set(tmp_path.glob("r1.ot.corrupt-*"))  # kept: names never collide
         snap.write_bytes(data)
         stale = tmp_path / ".r1.ot.tmp-999999"  # a write some crash cut short
         stale.write_bytes(data[:10])
@@ -168,11 +167,13 @@ def test_corrupt_or_mismatched_snapshot_is_moved_aside(hub: tuple[zenoh.Session,
             empty = full_map(s, rk)
             assert mapper.status().handler_errors == 0
         assert empty.leaves == 0 and empty.scans == 0, what  # started empty
-        aside = list(tmp_path.glob("r1.ot.corrupt-*"))
+        aside = sorted(set(tmp_path.glob("r1.ot.corrupt-*")) - earlier)
         assert len(aside) == 1 and aside[0].read_bytes() == data, what  # kept, unchanged
         assert not snap.exists() and not stale.exists(), what  # nothing scanned: no snapshot
         msgs = [r.getMessage() for r in caplog.records]
         assert any(str(snap) in m and aside[0].name in m for m in msgs), (what, msgs)
+        for old in earlier:  # and the earlier ones are untouched
+            assert old.read_bytes() in cases.values()
         if what == "resolution":
             assert any("resolution 0.1" in m for m in msgs), msgs
 

@@ -15,7 +15,7 @@ import zenoh
 from netutil import free_port
 
 from octodiff.common.camera import Intrinsics
-from octodiff.common.change_messages import ChangeReports
+from octodiff.common.change_messages import ChangeReports, InconsistentCellsMessage
 from octodiff.common.codec import ZENOH_ENCODING, decode, encode
 from octodiff.common.keys import RobotKeys
 from octodiff.common.map_delta import MapReplica, make_delta
@@ -233,3 +233,45 @@ def test_comparator_and_clusterer_find_an_added_box(hub: tuple[zenoh.Session, st
     b = np.asarray(object_box(target, added[0]))
     c = np.asarray(exceeding[0].center)
     assert np.all(c >= b[:3] - 0.05) and np.all(c <= b[3:] + 0.05), (c, b)
+
+
+def test_mapper_and_comparator_work_on_each_update_within_their_rate_caps(
+        hub: tuple[zenoh.Session, str], common: dict[str, Any], tmp_path: Any) -> None:
+    """No timer paces them: with both rate caps at an hour, the first scan still gives a delta
+    and the delta a comparison at once; what comes within the cap waits and coalesces (the
+    next delta carries both later scans; the comparator runs no second cycle)."""
+    s, _ = hub
+    rk = RobotKeys(common["fleet"], "r1")
+    _, fs = frames(3)
+    scans = [PosedDepth(stamp=f.stamp, depth=f.depth, intrinsics=f.intrinsics, pose=f.true_pose)
+             for f in fs]
+    model = OccupancyMap(0.05)
+    model.save(tmp_path / "empty.bt")
+    mapper = MapperService(MapperSettings(**common, delta_period=3600.0))
+    comp = ComparatorService(ComparatorSettings(**common, model_file=str(tmp_path / "empty.bt"),
+                                                period=3600.0, sync_on_start=False))
+    deltas, dsub = collect(s, rk.map_delta)
+    cells, csub = collect(s, rk.cells)
+
+    def put(p: PosedDepth) -> None:
+        s.put(rk.scan_depth, encode(p), encoding=ENC,
+              congestion_control=zenoh.CongestionControl.BLOCK)
+
+    with ServiceThread(comp), ServiceThread(mapper):
+        wait_alive(s, comp, mapper)
+        put(scans[0])
+        d1 = decode(deltas.get(timeout=20), MapDelta)
+        c1 = decode(cells.get(timeout=20), InconsistentCellsMessage)
+        put(scans[1])
+        put(scans[2])
+        wait_for(lambda: mapper.status().metrics.get("scans") == 3, 20)
+        [r for r in s.get(rk.map_full, timeout=10)]  # flushes what the cap held back
+        d2 = decode(deltas.get(timeout=20), MapDelta)
+        wait_for(lambda: any(k.key == rk.map_delta and k.handled == 2
+                             for k in comp.status().keys), 20)
+        comp_cycles = comp.status().metrics["cycles"]
+    dsub.undeclare()
+    csub.undeclare()
+    assert d1.scans == 1 and (c1.map_seq, c1.scans) == (d1.seq, 1)
+    assert (d2.seq, d2.scans) == (d1.seq + 1, 3)  # one delta for the two scans the cap held
+    assert comp_cycles == 1 and cells.empty()  # the second delta waits for the cap

@@ -152,8 +152,11 @@ def test_store_recovers_every_appended_update(tmp_path: Path) -> None:
         assert encode(back.state()) == encode(wm.state())
         assert st.robots() == {"r1": 14.0}
         assert back.since(2) is not None  # recovered history answers since-queries
-        st.compact(back)
-        assert st.load().revision == 5
+        assert st.compact(keep=2) == 3  # revisions 4 and 5 stay as updates
+        again = st.load()
+        assert again.revision == 5 and encode(again.state()) == encode(wm.state())
+        assert again.since(3) is not None and again.since(2) is None
+        assert st.compact(keep=10) == 3  # nothing more to fold
     # the journal is WAL
     con = sqlite3.connect(path)
     assert con.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
@@ -173,3 +176,32 @@ def test_store_refuses_a_foreign_file(tmp_path: Path) -> None:
 def test_empty_graph_round_trip() -> None:
     wm = WorldModel(SceneGraph())
     assert wm.state().nodes == () and wm.since(0) is not None
+
+
+def test_store_with_a_corrupt_row_names_the_revision(tmp_path: Path) -> None:
+    path = tmp_path / "wm.sqlite"
+    wm = WorldModel(sample_world_model())
+    with WorldModelStore(path) as st:
+        st.initialise(wm)
+        for i in range(3):
+            u = wm.accept(ev(EventKind.MISSING, f"pallet-{i + 1}", t=10 + i))
+            assert not isinstance(u, Rejection)
+            st.append(u)
+    con = sqlite3.connect(path)
+    con.execute("UPDATE updates SET payload = ? WHERE revision = 2", (b"\x93garbage",))
+    con.commit()
+    con.close()
+    with WorldModelStore(path) as st, pytest.raises(ValueError, match="update 2"):
+        st.load()
+
+
+def test_a_delta_that_does_not_fit_leaves_the_replica_as_it_was() -> None:
+    auth = WorldModel(sample_world_model())
+    rep = WorldModel()
+    rep.load_state(auth.state())
+    u = auth.accept(ev(EventKind.MISSING, "pallet-1"))
+    assert not isinstance(u, Rejection)
+    bad = u.model_copy(update={"nodes": (u.nodes[0].model_copy(update={"parent": "ghost"}),)})
+    with pytest.raises(ValueError):
+        rep.apply_delta(WorldModelDelta(from_revision=0, to_revision=1, updates=(bad,)))
+    assert rep.revision == 0 and rep.graph["pallet-1"].state == "present"

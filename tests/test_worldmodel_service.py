@@ -355,3 +355,33 @@ def test_hostile_reports_are_counted_and_change_nothing(
     r1.cycle([missing_report(BOXES[0])])
     r1.cycle([missing_report(BOXES[0])])
     wait_for(lambda: get_state(cs, fleet).revision == 1, 5, "an update after the garbage")
+
+
+def test_the_store_is_compacted_as_revisions_grow(tmp_path: Path, fleet: str) -> None:
+    import sqlite3
+
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    wm_file = tmp_path / "wm.json"
+    G.save(wm_file)
+    store = tmp_path / "wm.sqlite"
+    with peer(ep, listen=True) as ss:
+        svc = WorldModelService(WorldModelSettings(
+            fleet=fleet, zenoh_mode="peer", multicast_scouting=False,
+            worldmodel_file=str(wm_file), store=str(store), compact_every=2, history=1,
+            params={"min_observations": 1, "min_seconds": 0.0}), session=ss)
+        with ServiceThread(svc), peer(ep) as cs:
+            wait_for(lambda: isinstance(get_state(cs, fleet), WorldModelState), 5, "state")
+            r1 = Robot(cs, fleet, "r1")
+            for oid in BOXES[:5]:
+                r1.cycle([missing_report(oid)])
+            wait_for(lambda: get_state(cs, fleet).revision == 5, 5, "five updates")
+            final = get_state(cs, fleet)
+    con = sqlite3.connect(store)
+    base_rev = con.execute("SELECT revision FROM base").fetchone()[0]
+    kept = [r for (r,) in con.execute("SELECT revision FROM updates ORDER BY revision")]
+    con.close()
+    assert base_rev >= 3 and kept == list(range(base_rev + 1, 6)) and len(kept) <= 2
+    from octodiff.common.worldmodel_store import WorldModelStore
+
+    with WorldModelStore(store) as st:
+        assert st.load().state().nodes == final.nodes

@@ -20,9 +20,9 @@ services:
   # robot r1's pipeline
   - ingest                                  # camera/depth + tf -> scan/depth
   - name: mapper                            # scan/* -> map/delta, map/full
-    settings: {resolution: 0.05, delta_period: 0.5, params: {fast: true}}
+    settings: {resolution: 0.05, delta_period: 0.1, params: {fast: true}}
   - name: comparator                        # model vs map/delta -> cells
-    settings: {model_file: octodiff-demo/model.bt, period: 1.0}
+    settings: {model_file: octodiff-demo/model.bt, period: 0.1}
   - clusterer                               # cells -> changes
   # the planner: fleet-wide World Model (worldmodel/delta, worldmodel/state)
   - name: worldmodel
