@@ -21,8 +21,9 @@ a frame's send time to the first ``map/delta`` / ``cells`` / ``changes`` message
 covers it (median, p99, max; every message gives one sample: its stamp is the newest frame in
 the map it was computed from), frames dropped or skipped per service (status counters),
 and bytes/s per key (every sample on ``octodiff/<fleet>/**``, counted by a subscriber of the
-same session, over the replay window), and the CPU the process used over that window (cores:
-CPU seconds of all its threads / wall seconds). ``--repeats N`` runs it N times (a shared
+same session, over the replay window), and the CPU the process used from the replay's start
+to the last ``changes`` (cores: CPU seconds of all its threads / wall seconds; and CPU ms per
+frame). ``--repeats N`` runs it N times (a shared
 machine is noisy) and adds a table of every run's headline figures and their medians.
 ``--json`` prints the numbers as JSON lines instead (one per run).
 """
@@ -51,6 +52,39 @@ def _pct(xs: list[float], q: float) -> float:
     return float(np.percentile(np.asarray(xs), q))
 
 
+def build_model_map(scene: Any, trajectory: Any, intrinsics: Any, resolution: float,
+                    seconds: float, path: Path, noise_seed: int = 1) -> None:
+    """The *model* map: ``seconds`` of ``trajectory`` in ``scene`` rendered at 10 fps and
+    integrated directly (fast mode, 4 m range), saved to ``path`` (``.bt``). Also warms up
+    the integration code of this process."""
+    from octodiff.common.occupancy_map import OccupancyMap
+    from octodiff.sim_feeds.camera import NoiseConfig, PoseErrorConfig, render_sequence
+
+    model = OccupancyMap(resolution)
+    for f in render_sequence(scene, trajectory, intrinsics, NoiseConfig(seed=noise_seed),
+                             fps=10.0, duration=seconds, pose_error=PoseErrorConfig.none(),
+                             keep_render=False):
+        model.insert_depth_image(f.depth, f.intrinsics, f.believed_pose, max_range=4.0,
+                                 fast=True)
+    model.save(path)
+
+
+def record_sweep(scene: Any, trajectory: Any, intrinsics: Any, fps: float, seconds: float,
+                 path: Path, fleet: str, robot: str, noise_seed: int = 101) -> int:
+    """``seconds`` of ``trajectory`` in ``scene`` rendered at ``fps`` (Kinect noise, no pose
+    error) and recorded to ``path`` (MCAP: ``tf`` + ``camera/depth`` per frame on ``robot``'s
+    keys); returns the number of frames."""
+    from octodiff.sim_feeds.camera import NoiseConfig, PoseErrorConfig, render_sequence
+    from octodiff.sim_feeds.recording import RecordingWriter, record_frames
+
+    with RecordingWriter(path) as w:
+        return record_frames(
+            render_sequence(scene, trajectory, intrinsics, NoiseConfig(seed=noise_seed),
+                            fps=fps, duration=seconds, pose_error=PoseErrorConfig.none(),
+                            keep_render=False),
+            w, fleet, robot, color=False)
+
+
 def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
         delta_period: float, timeout: float, out: Path) -> dict[str, Any]:
     import zenoh
@@ -60,7 +94,6 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
     from octodiff.common.codec import ZENOH_ENCODING, decode
     from octodiff.common.keys import RobotKeys, WorldModelKeys
     from octodiff.common.map_messages import MapDelta
-    from octodiff.common.occupancy_map import OccupancyMap
     from octodiff.common.worldmodel_messages import WorldModelDelta
     from octodiff.services.base import Service, ServiceThread
     from octodiff.services.clusterer import ClustererService
@@ -69,8 +102,7 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
     from octodiff.services.mapper import MapperService, MapperSettings
     from octodiff.services.session import close, undeclare, zenoh_config
     from octodiff.services.worldmodel import WorldModelService, WorldModelSettings
-    from octodiff.sim_feeds.camera import NoiseConfig, PoseErrorConfig, render_sequence
-    from octodiff.sim_feeds.recording import RecordingReader, RecordingWriter, record_frames, replay
+    from octodiff.sim_feeds.recording import RecordingReader, replay
     from octodiff.sim_feeds.scenarios import rack_scenarios, rack_search_region
     from octodiff.sim_feeds.scene import ObjectKind
     from octodiff.sim_feeds.trajectory import ArmSweep
@@ -85,14 +117,8 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
 
     # ---- the model map (also warms up the integration code) -------------------------------
     t0 = time.perf_counter()
-    model = OccupancyMap(resolution)
-    for f in render_sequence(base, ArmSweep.for_rack(base), k, NoiseConfig(seed=1), fps=10.0,
-                             duration=seconds, pose_error=PoseErrorConfig.none(),
-                             keep_render=False):
-        model.insert_depth_image(f.depth, f.intrinsics, f.believed_pose, max_range=4.0,
-                                 fast=True)
     model_path = out / "model.bt"
-    model.save(model_path)
+    build_model_map(base, ArmSweep.for_rack(base), k, resolution, seconds, model_path)
     t_model = time.perf_counter() - t0
     # the World Model starts with the base scene's graph (as in the demo), in memory
     wm_path = out / "worldmodel.json"
@@ -105,11 +131,7 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
     # ---- the target sweep, recorded -------------------------------------------------------
     t0 = time.perf_counter()
     rec = out / "sweep.mcap"
-    with RecordingWriter(rec) as w:
-        n_frames = record_frames(
-            render_sequence(target, traj, k, NoiseConfig(seed=101), fps=fps, duration=seconds,
-                            pose_error=PoseErrorConfig.none(), keep_render=False),
-            w, FLEET, ROBOT, color=False)
+    n_frames = record_sweep(target, traj, k, fps, seconds, rec, FLEET, ROBOT)
     t_render = time.perf_counter() - t0
 
     # ---- services on one peer session ----------------------------------------------------
@@ -251,6 +273,7 @@ def run(seconds: float, fps: float, vga: bool, resolution: float, period: float,
         "frames": n_frames, "fps": fps, "camera": f"{k.width}x{k.height}",
         "resolution": resolution, "comparator_period": period, "delta_period": delta_period,
         "cpu_cores": (cpu1 - cpu0) / (t_end - t_replay0),
+        "cpu_ms_per_frame": 1e3 * (cpu1 - cpu0) / n_frames,
         "render_s": round(t_render, 2), "model_s": round(t_model, 2),
         "replay_s": round(t_replay1 - t_replay0, 3), "replay_max_late_ms":
             round(1e3 * stats.max_late, 1),
@@ -280,7 +303,8 @@ def table(r: dict[str, Any]) -> str:
            f"| frames integrated / s at the mapper | {r['mapper_fps']:.1f} |",
            f"| frames integrated (of {r['frames']}) | {r['mapper_scans']} |",
            f"| every frame reached `changes` | {r['all_frames_in_changes']} |",
-           f"| CPU of the process, cores | {r['cpu_cores']:.2f} |"]
+           f"| CPU of the process: cores / ms per frame | {r['cpu_cores']:.2f} / "
+           f"{r['cpu_ms_per_frame']:.1f} |"]
     for name, lat in r["latency"].items():
         out.append(f"| frame -> `{name}`: median / p99 / max ms ({lat['messages']} msgs) | "
                    f"{lat['median_ms']:.0f} / {lat['p99_ms']:.0f} / {lat['max_ms']:.0f} |")
@@ -307,7 +331,7 @@ def summary(runs: list[dict[str, Any]]) -> str:
     cols = [("load", lambda r: r["load"][0]),
             ("frames/s mapped", lambda r: r["mapper_fps"]),
             ("dropped", lambda r: sum(s["dropped"] for s in r["services"].values())),
-            ("CPU cores", lambda r: r["cpu_cores"]),
+            ("CPU ms / frame", lambda r: r["cpu_ms_per_frame"]),
             ("changes/msg median ms", lambda r: r["latency"]["changes"]["median_ms"]),
             ("changes/msg p99 ms", lambda r: r["latency"]["changes"]["p99_ms"]),
             ("changes/frame median ms", lambda r: r["latency"]["changes"]["frame_median_ms"]),

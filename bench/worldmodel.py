@@ -81,9 +81,15 @@ class Scenario:
     change_period: float  # each robot sees a real change this often, s
     seed: int = 0
     warmup: float = 1.0  # no real change before, s
+    #: boxes no real change of the scenario touches (another part of a bench changes them)
+    reserved: tuple[str, ...] = ()
 
     def names(self) -> list[str]:
         return [f"r{i:03d}" for i in range(self.robots)]
+
+    def boxes(self) -> list[str]:
+        """The sample's boxes the real changes take turns on (sorted, minus ``reserved``)."""
+        return [b for b in _sample_boxes() if b not in set(self.reserved)]
 
     def phase(self, i: int) -> float:
         return round(i / (self.robots * self.rate) / PHASE_QUANTUM) * PHASE_QUANTUM
@@ -156,7 +162,7 @@ class Reports:
         self.sc = sc
         g = sample_world_model()
         self.graph = g
-        self.boxes = _sample_boxes()
+        self.boxes = sc.boxes()
         self.episodes = episodes(sc, self.boxes)
         by: dict[tuple[int, int], Episode] = {}
         for e in self.episodes:
@@ -231,12 +237,13 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str,
     from octodiff.sim_feeds.world_model import sample_world_model
 
     class TimedWorldModelService(WorldModelService):
-        """Records, per ``changes`` message, the wall and CPU time of the handler, and per
-        revision the message that made it."""
+        """Records, per ``changes`` message, the wall and CPU time of the handler and its
+        source, stamp, start and end, and per revision the message that made it."""
 
         def setup(self) -> None:
             self.handler_wall: list[float] = []
             self.handler_cpu: list[float] = []
+            self.handled: list[tuple[str, float, float, float]] = []
             self.made: list[tuple[int, str, float, float, float]] = []
             self.profiler = cProfile.Profile() if profile else None
             self.append_wall: list[float] = []
@@ -260,6 +267,7 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str,
             t1 = time.monotonic()
             self.handler_wall.append(t1 - t0)
             self.handler_cpu.append(time.thread_time() - c0)
+            self.handled.append((msg.source, msg.stamp, t0, t1))
             for r in range(rev0 + 1, self.wm.revision + 1):
                 self.made.append((r, msg.source, msg.stamp, t0, t1))
 
@@ -305,7 +313,9 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str,
     wall = max(end[0] - w0, 1e-9)
     conn.send(("result", {
         "handler_wall": svc.handler_wall, "handler_cpu": svc.handler_cpu, "made": svc.made,
-        "append_wall": svc.append_wall,
+        "handled": svc.handled, "append_wall": svc.append_wall,
+        "events": {u.revision: u.event.describe() if u.event is not None else "edit"
+                   for u in svc.wm.recent()},
         "thread_cores": (end[1] - c0) / wall, "process_cores": (end[2] - p0) / wall,
         "window_s": wall, "metrics": metrics,
         "store_bytes": sum(p.stat().st_size for p in Path(workdir).glob("worldmodel.sqlite*")),
@@ -478,6 +488,25 @@ def run_once(sc: Scenario, procs: int, replicas: int | None = None,
     """One run of scenario ``sc`` with the robots in ``procs`` processes; ``replicas``: how
     many robots (spread over the fleet) keep a replica, the others only count the deltas
     (``None``: all)."""
+    raw = run_processes(sc, procs, replicas, profile)
+    return _figures(sc, raw["procs"], raw["state_bytes"], raw["status"], raw["planner"],
+                    raw["robots"], raw["load"])
+
+
+#: another child of a run: ``target(conn, endpoint, fleet, *args)``, its name; it talks the
+#: robots' protocol over ``conn`` (see :func:`run_processes`)
+Child = tuple[Any, tuple[Any, ...], str]
+
+
+def run_processes(sc: Scenario, procs: int, replicas: int | None = None,
+                  profile: str | None = None, others: list[Child] | None = None
+                  ) -> dict[str, Any]:
+    """Run scenario ``sc``: the router here, the planner and the robots (in ``procs``
+    processes) as children; the raw results of every process. ``others``: more children
+    that follow the robots' protocol (send ``prepared``; on ``connect`` join the router and
+    send ``ready``; on ``("start", t0)`` run from monotonic time ``t0`` and send
+    ``published`` when all they send is out; on ``("final", revision)`` send
+    ``("result", ...)``); their results come back in order as ``others``."""
     import zenoh
 
     from octodiff.common.keys import WorldModelKeys
@@ -508,6 +537,13 @@ def run_once(sc: Scenario, procs: int, replicas: int | None = None,
                 p = ctx.Process(target=_robots_main, args=(b, ep, fleet, asdict(sc), g,
                                                            with_replica),
                                 name=f"robots-{n}", daemon=True)
+                p.start()
+                children.append(p)
+                r_conns.append(a)
+            for target, args, name in others or []:
+                a, b = ctx.Pipe()
+                p = ctx.Process(target=target, args=(b, ep, fleet, *args), name=name,
+                                daemon=True)
                 p.start()
                 children.append(p)
                 r_conns.append(a)
@@ -546,7 +582,7 @@ def run_once(sc: Scenario, procs: int, replicas: int | None = None,
             assert st is not None
             for c in r_conns:
                 c.send(("final", st["revision"]))
-            robot_results = [_expect(c, "result", children) for c in r_conns]
+            results = [_expect(c, "result", children) for c in r_conns]
             p_conn.send(("stop", None))
             planner_result = _expect(p_conn, "result", children)
             for p in children:
@@ -556,7 +592,9 @@ def run_once(sc: Scenario, procs: int, replicas: int | None = None,
                 if p.is_alive():
                     p.terminate()
                     p.join(5)
-    return _figures(sc, n_proc, state_bytes, st, planner_result, robot_results, load0)
+    return {"procs": n_proc, "state_bytes": state_bytes, "status": st,
+            "planner": planner_result, "robots": results[:len(groups)],
+            "others": results[len(groups):], "load": load0}
 
 
 def _figures(sc: Scenario, procs: int, state_bytes: int, status: dict[str, Any],
@@ -599,7 +637,7 @@ def _figures(sc: Scenario, procs: int, state_bytes: int, status: dict[str, Any],
     delta_bytes = int(np.median(bytes_1)) if bytes_1 else 0
     up = sum(x[3] for x in log) / sc.seconds
     revs = len(planner["made"])
-    expected = sum(1 for e in episodes(sc, _sample_boxes()) if e.confirms)
+    expected = sum(1 for e in episodes(sc, sc.boxes()) if e.confirms)
     return {
         "robots": sc.robots, "rate": sc.rate, "seconds": sc.seconds, "procs": procs,
         "change_period": sc.change_period, "cpus": os.cpu_count(),
@@ -793,7 +831,7 @@ def main(argv: list[str] | None = None) -> int:
         sc = Scenario(robots=n, rate=a.rate, seconds=seconds, change_period=a.change_period,
                       seed=a.seed)
         try:
-            episodes(sc, _sample_boxes())
+            episodes(sc, sc.boxes())
         except ValueError as e:
             ap.error(str(e))
         for _ in range(a.repeats):

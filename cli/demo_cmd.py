@@ -46,6 +46,11 @@ DWELL_FRAMES = 8
 DWELL_WALL_S = 2.0
 
 
+#: one sweep sees each box in only a few comparison cycles (the planner's default asks for
+#: three growing observations; here two, over at least a second of sensor time)
+WM_PARAMS = {"min_observations": 2, "min_seconds": 1.0}
+
+
 def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int = 0,
              timeout: float = 45.0, console: Any = None, rrd: Path | None = None
              ) -> dict[str, Any]:
@@ -132,7 +137,8 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
     services: list[Service[Any, Any]] = [
         WorldModelService(WorldModelSettings(**{**common, "robot": None},
                                              worldmodel_file=str(wm_path),
-                                             store=str(store_path)), session=session),
+                                             store=str(store_path),
+                                             params=WM_PARAMS), session=session),
         VizService(VizSettings(**common, save=str(rrd)), session=session),
         ClustererService(ClustererService.Settings(**common, params=cparams), session=session),
         MapperService(MapperSettings(**common, resolution=resolution, delta_period=0.25,

@@ -21,8 +21,8 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    ``move_radius``, make one ``MOVED``. The displacement: along an axis where the exceeding
    report reaches past O's box on one side only, how far it reaches past it (a move shorter
    than O uncovers a strip at one end and takes one beyond the other: their centres are
-   about O's length apart, whatever the move); along the other axes the centres'
-   difference (z kept 0 for floor and shelf objects: they slide on their support). Several
+   about O's length apart, whatever the move); along the other axes the difference of the
+   reports' box centres (z kept 0 for floor and shelf objects: they slide on their support). Several
    objects of one rack moving by the same small delta, or structure evidence on both sides,
    are the **rack nudged**.
 5. **Missing**: a missing report fitting solid O with no partner is O ``MISSING``, unless O
@@ -179,8 +179,9 @@ def _shift(x: _Report, y: _Report, olo: FloatArray, ohi: FloatArray, tol: float
     uncovered at one end and takes a strip beyond the other, so the two centres are about one
     object length apart whatever the move: along an axis where ``y`` reaches past the object
     on one side only (by more than ``tol``), the move is how far it reaches past it; along
-    the others (``y`` within the old extent, or past both sides) the centres' difference."""
-    d = y.c - x.c
+    the others (``y`` within the old extent, or past both sides) the difference of the two
+    boxes' centres (not of the cells' centres: the two reports may show different faces)."""
+    d = (y.lo + y.hi) / 2 - (x.lo + x.hi) / 2
     past_hi = y.hi > ohi + tol
     past_lo = y.lo < olo - tol
     return np.asarray(np.where(past_hi & ~past_lo, y.hi - ohi,

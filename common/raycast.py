@@ -40,6 +40,13 @@ def _index(k0, dims, kx, ky, kz):  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, inline="always")
+def _flat(k0, dims, kx, ky, kz):  # type: ignore[no-untyped-def]
+    """Scratch index of a cell key whose x and y lie in the scratch box; z may not (a scan's
+    box is traced in z slabs when it is large), the index is then outside [0, size)."""
+    return ((kz - k0[2]) * dims[1] + (ky - k0[1])) * dims[0] + (kx - k0[0])
+
+
+@nb.njit(cache=True, inline="always")
 def _axis_init(k0, o, d, resolution):  # type: ignore[no-untyped-def]
     """(step, tMax, tDelta) along one axis, with OctoMap's float/double mix."""
     if d > 0.0:
@@ -60,6 +67,15 @@ def _first(a, b, wins_tie):  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, inline="always")
+def _d_first(tD, tA, tB, DA, DB):  # type: ignore[no-untyped-def]
+    """Is D's crossing the next one? One comparison in the common case: when D wins or loses
+    both ties, or when it is strictly first."""
+    if DA == DB:
+        return _first(tD, min(tA, tB), DA)
+    return tD < min(tA, tB) or (_first(tD, tA, DA) and _first(tD, tB, DB))
+
+
+@nb.njit(cache=True, inline="always")
 def _walk(scratch, idx, idx_end, n_end, n_free, flen, tD, dD, sD, tA, dA, sA, tB, dB, sB,  # type: ignore[no-untyped-def]
           DA, DB, AB):
     """The incremental phase of OctoMap's DDA with axes given as (D)ominant, A, B.
@@ -73,30 +89,30 @@ def _walk(scratch, idx, idx_end, n_end, n_free, flen, tD, dD, sD, tA, dA, sA, tB
     OctoMap ends a ray at the end cell (reachable only after exactly ``n_end`` steps, since
     every axis moves monotonically towards it) or once all of tMax pass the ray's length.
     Neither can happen before step ``n_free`` (the caller's lower bound on the crossings
-    within the length), so those steps skip both tests. The scratch box (origin and end cells
-    padded by one) holds the walk until the tests end it; the bounds test guards memory
-    regardless. The index is unsigned so that indexing needs no wraparound."""
+    within the length), so those steps skip both tests. The scan's box (origin and end cells
+    padded by one) holds the walk until the tests end it; cells outside the scratch (another
+    z slab of the box) are skipped. The index is unsigned so that indexing needs no
+    wraparound and an index below the slab is out of range too."""
     size = np.uint64(scratch.shape[0])
     u = np.uint64(idx)
     n = 1
+    uD, uA, uB = np.uint64(sD), np.uint64(sA), np.uint64(sB)
     while n < n_free:
-        if _first(tD, tA, DA) and _first(tD, tB, DB):
+        if _d_first(tD, tA, tB, DA, DB):
             tD += dD
-            u += np.uint64(sD)
+            u += uD
         elif _first(tA, tB, AB):
             tA += dA
-            u += np.uint64(sA)
+            u += uA
         else:
             tB += dB
-            u += np.uint64(sB)
-        if u >= size:
-            return
-        if scratch[u] == 0:  # read first: rays share cells near the origin
+            u += uB
+        if u < size and scratch[u] == 0:  # read first: rays share cells near the origin
             scratch[u] = 1
         n += 1
     u_end = np.uint64(idx_end)
     while n < MAX_STEPS:
-        if _first(tD, tA, DA) and _first(tD, tB, DB):
+        if _d_first(tD, tA, tB, DA, DB):
             tD += dD
             u += np.uint64(sD)
         elif _first(tA, tB, AB):
@@ -107,9 +123,9 @@ def _walk(scratch, idx, idx_end, n_end, n_free, flen, tD, dD, sD, tA, dA, sA, tB
             u += np.uint64(sB)
         if n == n_end and u == u_end:
             return
-        if min(min(tD, tA), tB) > flen or u >= size:
+        if min(min(tD, tA), tB) > flen:
             return
-        if scratch[u] == 0:
+        if u < size and scratch[u] == 0:
             scratch[u] = 1
         n += 1
 
@@ -157,11 +173,9 @@ def _trace_free_from(ox, oy, oz, ex, ey, ez, t0, resolution, res_factor, scratch
     )  # fmt: skip
     if not inside or (k0x == kex and k0y == key_ and k0z == kez):
         return
-    idx = _index(k0, dims, k0x, k0y, k0z)
-    idx_end = _index(k0, dims, kex, key_, kez)
-    if idx < 0 or idx_end < 0:
-        return
-    if scratch[idx] == 0:
+    idx = _flat(k0, dims, k0x, k0y, k0z)
+    idx_end = _flat(k0, dims, kex, key_, kez)
+    if 0 <= idx < scratch.shape[0] and scratch[idx] == 0:
         scratch[idx] = 1
     ax_, tx, ddx = _axis_init(k0x, ox, dx, resolution)
     ay_, ty, ddy = _axis_init(k0y, oy, dy, resolution)
@@ -217,91 +231,111 @@ def _mark_hits(points, hit, res_factor, scratch, k0, dims):  # type: ignore[no-u
 
 CHUNK = 256
 TASKS = 64
-# Per-ray state in the chunk arrays: F rows (float64) and I rows (int64).
+# Per-ray state in the chunk arrays, row r of a chunk at r * CHUNK: `fstate` (float64) and
+# `istate` (int64).
 F_T, F_D, F_LEN = 0, 3, 6  # tMax x/y/z, tDelta x/y/z, ray length
-I_STEP, I_END, I_NEND, I_NFREE, I_OK = 0, 3, 4, 5, 6  # strides x/y/z, end index, steps
+I_STEP, I_END, I_NEND, I_NFREE, I_OK = 0, 3, 4, 5, 6  # strides x/y/z, end index, steps, valid
+F_ROWS, I_ROWS = 7, 7
 
 
 @nb.njit(cache=True, inline="always")
-def _crossings_within(t0, dd, length):  # type: ignore[no-untyped-def]
-    """A lower bound on #{j >= 0 : tMax after j steps <= length} along one moving axis.
-    The repeated sums t0 + dd + dd ... drift from t0 + j dd by at most j + 2 roundings;
-    the slack allows 2^7 times that."""
-    q = (length - t0) / dd
-    slack = (abs(q) + 16.0) * 2.0**-46 * (length + abs(t0) + dd)
-    c = np.floor((length - t0 - slack) / dd) + 1.0
+def _crossings_within(t0, d, length, res_factor):  # type: ignore[no-untyped-def]
+    """A lower bound on #{j >= 0 : tMax after j steps <= length} along an axis with
+    direction component d != 0 (tMax starts at t0 and grows by tDelta = res / |d|).
+
+    The j-th repeated sum t0 + tDelta + ... is within j roundings of |tMax| <= |t0| + j
+    tDelta of t0 + j tDelta, i.e. within j (|t0| / tDelta + j) 2^-53 steps; the quotient
+    below is off by a few roundings more. The slack allows 2^9 times all that."""
+    a = abs(d) * res_factor  # ~ 1 / tDelta
+    q = (length - t0) * a
+    s = abs(q) + abs(t0) * a + 16.0
+    c = np.floor(q - s * s * 2.0**-44) + 1.0
     return np.int64(min(c, 1e9)) if c > 0.0 else 0
 
 
 @nb.njit(cache=True, inline="always")
-def _setup_rays(points, lo, hi, origin, max_range, resolution, k_origin, border, k0, dims,  # type: ignore[no-untyped-def]
-                F, I, hit_idx):
-    """DDA start state of rays lo..hi (as `_trace_free_from` with t0 = 0 would compute it)
-    into F / I column j = i - lo, and each ray's occupied cell (or -1) into hit_idx[i].
+def _setup_rays(points, origin, max_range, resolution, k_origin, border, k0, dims, xyz,  # type: ignore[no-untyped-def]
+                fstate, istate, hit_idx):
+    """DDA start state of the rays ``points`` (at most CHUNK; as `_trace_free_from` with
+    t0 = 0 would compute it) into column j of the chunk arrays, and each ray's occupied cell
+    (or -1) into hit_idx[j].
 
-    OctoMap's max-range clip and the direction set-up share one square root: an unclipped
-    ray's direction is the point's offset itself. ``border[a, s]`` is the distance from the
-    origin to its cell's border along axis a in step direction s (0: +, 1: -).
-    I_NFREE is a lower bound on the crossings within the ray's length (see `_walk`)."""
+    Branch-free over contiguous arrays (``xyz`` holds the points by coordinate), so that the
+    compiler vectorises the divisions and square roots. OctoMap's max-range clip and the
+    direction set-up share one square root: an unclipped ray's direction is the point's
+    offset itself. ``border[a, s]`` is the distance from the origin to its cell's border
+    along axis a in step direction s (0: +, 1: -). I_NFREE is a lower bound on the crossings
+    within the ray's length (see `_walk`)."""
     res_factor = 1.0 / resolution
     lim = 2 * KEY_OFFSET
     ox, oy, oz = origin[0], origin[1], origin[2]
     r = np.float32(max_range)
-    for j in range(hi - lo):
-        i = lo + j
-        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+    clip_on = max_range >= 0.0
+    kox, koy, koz = k_origin[0], k_origin[1], k_origin[2]
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    bxp, bxm, byp, bym, bzp, bzm = (border[0, 0], border[0, 1], border[1, 0], border[1, 1],
+                                    border[2, 0], border[2, 1])
+    m = points.shape[0]
+    for j in range(m):
+        xyz[j], xyz[CHUNK + j], xyz[2 * CHUNK + j] = points[j, 0], points[j, 1], points[j, 2]
+    for j in range(m):
+        px, py, pz = xyz[j], xyz[CHUNK + j], xyz[2 * CHUNK + j]
         d0 = np.float32(px - ox)
         d1 = np.float32(py - oy)
         d2 = np.float32(pz - oz)
         n2 = np.float32(np.float32(np.float32(d0 * d0) + np.float32(d1 * d1)) + np.float32(d2 * d2))
         norm = math.sqrt(np.float64(n2))
-        clip = max_range >= 0.0 and norm > max_range
-        inv = np.float32(norm)
+        clip = clip_on & (norm > max_range)
+        inv = np.float32(norm) if clip else np.float32(1.0)
         ex = np.float32(ox + np.float32(np.float32(d0 / inv) * r)) if clip else px
         ey = np.float32(oy + np.float32(np.float32(d1 / inv) * r)) if clip else py
         ez = np.float32(oz + np.float32(np.float32(d2 / inv) * r)) if clip else pz
-        dx = np.float32(ex - ox) if clip else d0
-        dy = np.float32(ey - oy) if clip else d1
-        dz = np.float32(ez - oz) if clip else d2
+        dx = np.float32(ex - ox)  # = d0 when not clipped
+        dy = np.float32(ey - oy)
+        dz = np.float32(ez - oz)
         m2 = np.float32(np.float32(np.float32(dx * dx) + np.float32(dy * dy)) + np.float32(dz * dz))
-        length = np.float32(math.sqrt(np.float64(m2))) if clip else inv
+        length = np.float32(math.sqrt(np.float64(m2))) if clip else np.float32(norm)
         ok = length > 0
         ln = length if ok else np.float32(1.0)
         dx = np.float32(dx / ln)
         dy = np.float32(dy / ln)
         dz = np.float32(dz / ln)
         kx, ky, kz = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
-        ok = ok and 0 <= kx < lim and 0 <= ky < lim and 0 <= kz < lim
-        ok = ok and not (kx == k_origin[0] and ky == k_origin[1] and kz == k_origin[2])
-        x, y, z = kx - k0[0], ky - k0[1], kz - k0[2]
-        in_box = 0 <= x < dims[0] and 0 <= y < dims[1] and 0 <= z < dims[2]
-        end = (z * dims[1] + y) * dims[0] + x
-        hit_idx[i] = end if (in_box and not clip) else -1
+        ok = ok & (kx >= 0) & (kx < lim) & (ky >= 0) & (ky < lim) & (kz >= 0) & (kz < lim)
+        ok = ok & ~((kx == kox) & (ky == koy) & (kz == koz))
+        z = kz - k0[2]
+        end = (z * ny + (ky - k0[1])) * nx + (kx - k0[0])
+        hit_idx[j] = end if (z >= 0) & (z < nz) & ~clip else -1
+        # the cells of a ray lie within one cell of its origin's and end's keys: skip rays
+        # that miss this z slab
+        ok = ok & (max(kz, koz) + 1 >= k0[2]) & (min(kz, koz) - 1 < k0[2] + nz)
         fl = np.float64(length)
         fx, fy, fz = np.float64(dx), np.float64(dy), np.float64(dz)
-        tx = (border[0, 0] if dx > 0 else border[0, 1]) / fx if dx != 0 else _BIG
-        ty = (border[1, 0] if dy > 0 else border[1, 1]) / fy if dy != 0 else _BIG
-        tz = (border[2, 0] if dz > 0 else border[2, 1]) / fz if dz != 0 else _BIG
-        ddx = resolution / abs(fx) if dx != 0 else _BIG
-        ddy = resolution / abs(fy) if dy != 0 else _BIG
-        ddz = resolution / abs(fz) if dz != 0 else _BIG
-        F[F_T, j], F[F_T + 1, j], F[F_T + 2, j] = tx, ty, tz
-        F[F_D, j], F[F_D + 1, j], F[F_D + 2, j] = ddx, ddy, ddz
-        F[F_LEN, j] = fl
-        I[I_STEP, j] = 1 if dx > 0 else (-1 if dx < 0 else 0)
-        I[I_STEP + 1, j] = dims[0] if dy > 0 else (-dims[0] if dy < 0 else 0)
-        I[I_STEP + 2, j] = dims[0] * dims[1] if dz > 0 else (-dims[0] * dims[1] if dz < 0 else 0)
-        I[I_END, j] = end
-        n_end = abs(kx - k_origin[0]) + abs(ky - k_origin[1]) + abs(kz - k_origin[2])
-        I[I_NEND, j] = n_end
-        n_free = _crossings_within(tx, ddx, fl) if dx != 0 else 0
-        n_free += _crossings_within(ty, ddy, fl) if dy != 0 else 0
-        n_free += _crossings_within(tz, ddz, fl) if dz != 0 else 0
-        I[I_NFREE, j] = min(n_free, n_end)
-        I[I_OK, j] = 1 if (ok and in_box) else 0
+        zx, zy, zz = dx == 0, dy == 0, dz == 0
+        tx = _BIG if zx else (bxp if dx > 0 else bxm) / fx
+        ty = _BIG if zy else (byp if dy > 0 else bym) / fy
+        tz = _BIG if zz else (bzp if dz > 0 else bzm) / fz
+        fstate[F_T * CHUNK + j] = tx
+        fstate[(F_T + 1) * CHUNK + j] = ty
+        fstate[(F_T + 2) * CHUNK + j] = tz
+        fstate[F_D * CHUNK + j] = _BIG if zx else resolution / abs(fx)
+        fstate[(F_D + 1) * CHUNK + j] = _BIG if zy else resolution / abs(fy)
+        fstate[(F_D + 2) * CHUNK + j] = _BIG if zz else resolution / abs(fz)
+        fstate[F_LEN * CHUNK + j] = fl
+        istate[I_STEP * CHUNK + j] = 0 if zx else (1 if dx > 0 else -1)
+        istate[(I_STEP + 1) * CHUNK + j] = 0 if zy else (nx if dy > 0 else -nx)
+        istate[(I_STEP + 2) * CHUNK + j] = 0 if zz else (nx * ny if dz > 0 else -nx * ny)
+        istate[I_END * CHUNK + j] = end
+        n_end = abs(kx - kox) + abs(ky - koy) + abs(kz - koz)
+        istate[I_NEND * CHUNK + j] = n_end
+        n_free = ((0 if zx else _crossings_within(tx, fx, fl, res_factor))
+                  + (0 if zy else _crossings_within(ty, fy, fl, res_factor))
+                  + (0 if zz else _crossings_within(tz, fz, fl, res_factor)))
+        istate[I_NFREE * CHUNK + j] = min(n_free, n_end)
+        istate[I_OK * CHUNK + j] = 1 if ok else 0
 
 
-@nb.njit(cache=True, parallel=True)
+@nb.njit(cache=True, parallel=True, error_model="numpy")
 def mark_scan(points, origin, max_range, resolution, scratch, k0, dims):  # type: ignore[no-untyped-def]
     """Mark one scan into ``scratch`` (a box of cells starting at key ``k0``, x fastest):
     free cells of all rays in parallel, then the occupied end cells, which win. The same
@@ -317,34 +351,43 @@ def mark_scan(points, origin, max_range, resolution, scratch, k0, dims):  # type
         centre = (np.float64(k_origin[a] - KEY_OFFSET) + 0.5) * resolution
         border[a, 0] = (centre + np.float64(np.float32(resolution * 0.5))) - np.float64(origin[a])
         border[a, 1] = (centre + np.float64(np.float32(-resolution * 0.5))) - np.float64(origin[a])
-    start = _index(k0, dims, k_origin[0], k_origin[1], k_origin[2])
-    traced = start >= 0 and 0 <= k_origin[0] < lim and 0 <= k_origin[1] < lim and 0 <= k_origin[2] < lim
+    start = _flat(k0, dims, k_origin[0], k_origin[1], k_origin[2])
+    in_slab = 0 <= start < scratch.shape[0]
+    # the origin's x and y lie in the box (slabs split z only)
+    traced = 0 <= k_origin[0] - k0[0] < dims[0] and 0 <= k_origin[1] - k0[1] < dims[1]
+    for a in range(3):
+        traced = traced and 0 <= k_origin[a] < lim
     n_chunks = (n + CHUNK - 1) // CHUNK
     any_ray = np.zeros(TASKS, dtype=np.bool_)
     # each task takes every TASKS-th chunk and the threads split the tasks evenly, so every
     # thread gets chunks from all over the scan: neighbouring chunks cost alike (image
     # rows), so the threads finish together
     for t in nb.prange(TASKS):
-        F = np.empty((7, CHUNK), dtype=np.float64)
-        I = np.empty((7, CHUNK), dtype=np.int64)
+        fstate = np.empty(F_ROWS * CHUNK, dtype=np.float64)
+        istate = np.empty(I_ROWS * CHUNK, dtype=np.int64)
+        xyz = np.empty(3 * CHUNK, dtype=np.float32)
         for c in range(t, n_chunks, TASKS):
             lo = c * CHUNK
             hi = min(n, lo + CHUNK)
-            _setup_rays(points, lo, hi, origin, max_range, resolution, k_origin, border, k0,
-                        dims, F, I, hit_idx)
+            _setup_rays(points[lo:hi], origin, max_range, resolution, k_origin, border, k0,
+                        dims, xyz, fstate, istate, hit_idx[lo:hi])
             if not traced:
                 continue
             for j in range(hi - lo):
-                if I[I_OK, j] == 0:
+                if istate[I_OK * CHUNK + j] == 0:
                     continue
                 if not any_ray[t]:
                     any_ray[t] = True
-                    if scratch[start] == 0:
+                    if in_slab and scratch[start] == 0:
                         scratch[start] = 1
-                _walk_ray(scratch, start, I[I_END, j], I[I_NEND, j], I[I_NFREE, j],
-                          F[F_LEN, j], F[F_T, j], F[F_D, j], I[I_STEP, j],
-                          F[F_T + 1, j], F[F_D + 1, j], I[I_STEP + 1, j],
-                          F[F_T + 2, j], F[F_D + 2, j], I[I_STEP + 2, j])
+                _walk_ray(scratch, start, istate[I_END * CHUNK + j], istate[I_NEND * CHUNK + j],
+                          istate[I_NFREE * CHUNK + j], fstate[F_LEN * CHUNK + j],
+                          fstate[F_T * CHUNK + j], fstate[F_D * CHUNK + j],
+                          istate[I_STEP * CHUNK + j],
+                          fstate[(F_T + 1) * CHUNK + j], fstate[(F_D + 1) * CHUNK + j],
+                          istate[(I_STEP + 1) * CHUNK + j],
+                          fstate[(F_T + 2) * CHUNK + j], fstate[(F_D + 2) * CHUNK + j],
+                          istate[(I_STEP + 2) * CHUNK + j])
     for i in nb.prange(n):
         if hit_idx[i] >= 0:
             scratch[hit_idx[i]] = 2
@@ -398,52 +441,70 @@ def discretize_endpoints(points, resolution):  # type: ignore[no-untyped-def]
     return out
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, parallel=True, error_model="numpy")
 def prepare_scan(points, origin, max_range, resolution):  # type: ignore[no-untyped-def]
     """One pass over a scan: drop non-finite points and points outside the key space, and
     find the key box of everything the rays will touch (origin, range-clipped ends).
-    Returns (kept points, n non-finite, n outside, kmin, kmax)."""
+    Returns (kept points, n non-finite, n outside, kmin, kmax); the kept points are
+    ``points`` itself when none is dropped."""
     res_factor = 1.0 / resolution
     n = points.shape[0]
-    keep = np.zeros(n, dtype=np.bool_)
-    n_nan = 0
-    n_oob = 0
     lim = 2 * KEY_OFFSET
+    n_chunks = (n + CHUNK - 1) // CHUNK
+    keep = np.empty(n, dtype=np.bool_)
+    # per chunk: min x/y/z, max x/y/z, non-finite, outside
+    acc = np.empty((n_chunks, 8), dtype=np.int64)
+    ox, oy, oz = origin[0], origin[1], origin[2]
+    for c in nb.prange(n_chunks):
+        lo = c * CHUNK
+        hi = min(n, lo + CHUNK)
+        mn = np.full(3, lim, dtype=np.int64)
+        mx = np.full(3, -1, dtype=np.int64)
+        n_nan = 0
+        n_oob = 0
+        for i in range(lo, hi):
+            px, py, pz = points[i, 0], points[i, 1], points[i, 2]
+            if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
+                n_nan += 1
+                keep[i] = False
+                continue
+            kx, ky, kz = _key(px, res_factor), _key(py, res_factor), _key(pz, res_factor)
+            if not (0 <= kx < lim and 0 <= ky < lim and 0 <= kz < lim):
+                n_oob += 1
+                keep[i] = False
+                continue
+            keep[i] = True
+            ex, ey, ez, _ = _clip_to_range(ox, oy, oz, px, py, pz, max_range)
+            kx, ky, kz = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
+            mn[0], mn[1], mn[2] = min(mn[0], kx), min(mn[1], ky), min(mn[2], kz)
+            mx[0], mx[1], mx[2] = max(mx[0], kx), max(mx[1], ky), max(mx[2], kz)
+        acc[c, 0:3] = mn
+        acc[c, 3:6] = mx
+        acc[c, 6] = n_nan
+        acc[c, 7] = n_oob
     kmin = np.empty(3, dtype=np.int64)
     kmax = np.empty(3, dtype=np.int64)
-    ox, oy, oz = origin[0], origin[1], origin[2]
-    kmin[0] = kmax[0] = _key(ox, res_factor)
-    kmin[1] = kmax[1] = _key(oy, res_factor)
-    kmin[2] = kmax[2] = _key(oz, res_factor)
-    m = 0
-    for i in range(n):
-        px, py, pz = points[i, 0], points[i, 1], points[i, 2]
-        if not (np.isfinite(px) and np.isfinite(py) and np.isfinite(pz)):
-            n_nan += 1
-            continue
-        kx, ky, kz = _key(px, res_factor), _key(py, res_factor), _key(pz, res_factor)
-        if not (0 <= kx < lim and 0 <= ky < lim and 0 <= kz < lim):
-            n_oob += 1
-            continue
-        keep[i] = True
-        m += 1
-        ex, ey, ez, _ = _clip_to_range(ox, oy, oz, px, py, pz, max_range)
-        kx, ky, kz = _key(ex, res_factor), _key(ey, res_factor), _key(ez, res_factor)
-        kmin[0] = min(kmin[0], kx)
-        kmin[1] = min(kmin[1], ky)
-        kmin[2] = min(kmin[2], kz)
-        kmax[0] = max(kmax[0], kx)
-        kmax[1] = max(kmax[1], ky)
-        kmax[2] = max(kmax[2], kz)
-    out = np.empty((m, 3), dtype=np.float32)
+    for a in range(3):
+        kmin[a] = kmax[a] = _key(origin[a], res_factor)
+    n_nan = 0
+    n_oob = 0
+    for c in range(n_chunks):
+        for a in range(3):
+            kmin[a] = min(kmin[a], acc[c, a])
+            kmax[a] = max(kmax[a], acc[c, 3 + a])
+        n_nan += acc[c, 6]
+        n_oob += acc[c, 7]
+    for a in range(3):
+        kmin[a] = max(kmin[a] - 1, 0)
+        kmax[a] = min(kmax[a] + 1, lim - 1)
+    if n_nan + n_oob == 0:
+        return points, n_nan, n_oob, kmin, kmax
+    out = np.empty((n - n_nan - n_oob, 3), dtype=np.float32)
     j = 0
     for i in range(n):
         if keep[i]:
             out[j, 0], out[j, 1], out[j, 2] = points[i, 0], points[i, 1], points[i, 2]
             j += 1
-    for a in range(3):
-        kmin[a] = max(kmin[a] - 1, 0)
-        kmax[a] = min(kmax[a] + 1, lim - 1)
     return out, n_nan, n_oob, kmin, kmax
 
 

@@ -85,8 +85,9 @@ class WorldModelStore:
         """Keep ``robot``'s newest report stamp. Committed to the WAL without an fsync of
         its own (the planner calls this for every report: 200 fsyncs/s at 100 robots were
         most of its time): it survives a killed process, and the next :meth:`append`'s
-        fsync makes it power-safe too. Lost on power loss before that, it costs nothing:
-        a report taken again is rejected by the merge rule as a duplicate."""
+        fsync makes it power-safe too. Lost to a power cut before that, a report taken
+        again may count once more towards a confirmation; what it already changed is
+        rejected by the merge rule as a duplicate."""
         self._db.execute("PRAGMA synchronous=NORMAL")
         try:
             with self._tx():

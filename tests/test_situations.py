@@ -1,7 +1,8 @@
 """Object-level situations (sim_feeds/situations.py): a robot driven through a supermarket
 situation, live map + comparison cycles + association + confirmation + merge rule, must end
 with the right World Model update; and the association / confirmation rules the situations
-needed (moves shorter than the object, an empty box's content, repeated evidence).
+needed (moves shorter than the object, what is left of a moved object, an empty box's
+content, repeated or fading evidence).
 
 The drives run at a coarse resolution (8 cm, QVGA, 40 frames a lap) that still gives the right
 answer for these situations; the full table at 4 cm is in docs/quality.md.
@@ -47,7 +48,7 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_situations_end_as_the_right_object_updates(sset: ScenarioSet, cache: Path) -> None:
     results = {r.name: r for r in run_situations(
-        sset, COARSE, cache, ["pallet-moved", "box-missing", "robot-passing"])}
+        sset, COARSE, cache, ["pallet-moved", "box-missing", "pallet-missing"])}
     # the pallet put down out of its area: one move of that pallet by about the truth
     pm = results["pallet-moved"]
     pair = next(p for p in sset.pairs if p.situation == "pallet-moved")
@@ -68,12 +69,15 @@ def test_situations_end_as_the_right_object_updates(sset: ScenarioSet, cache: Pa
     written = [(u.event.kind, u.event.object_id) for u in bm.run.updates if u.event]
     assert written == [(EventKind.MISSING, gone[0])]
     assert {n.id: n.state for n in bm.run.updates[0].nodes}[gone[0]] == "removed"
-    # another robot driving past (its poses known to the planner): no update at all
-    rp = results["robot-passing"]
-    assert rp.run.updates == [] and rp.ok
-    assert rp.run.observed.get("robot-2", {}).get("robot", 0) > 0  # it was seen, as a robot
+    # a pallet taken away: that pallet missing, and the operator told
+    pg = results["pallet-missing"]
+    pair = next(p for p in sset.pairs if p.situation == "pallet-missing")
+    gone = [e.id for e in pair.truth if e.status.value == "missing"]
+    assert [(u.event.kind, u.event.object_id) for u in pg.run.updates if u.event] == [
+        (EventKind.MISSING, gone[0])]
+    assert [n.kind for n in pg.run.notifications] == ["pallet_missing"]
     table = markdown_table(list(results.values()))
-    assert table.count("\n") == 4 and "| box-missing |" in table
+    assert table.count("\n") == 4 and "| box-missing |" in table and "correct" in table
 
 
 def test_model_map_is_cached_and_bad_names_are_refused(sset: ScenarioSet, cache: Path
@@ -139,6 +143,19 @@ def test_a_move_shorter_than_the_object_has_the_true_displacement(d: float) -> N
     ev = associate([mis, exc], IDX, source="r1", stamp=1.0).events
     assert [(e.kind, e.object_id) for e in ev] == [(EventKind.MOVED, BOX)]
     np.testing.assert_allclose(ev[0].delta, [0.0, d, 0.0], atol=1e-9)  # type: ignore[arg-type]
+
+
+def test_what_is_left_of_a_moved_object_is_part_of_the_move() -> None:
+    lo, hi = box(BOX)
+    d = 0.2
+    strip = rep("missing", lo, np.array([hi[0], lo[1] + d, hi[2]]))
+    side = rep("missing", np.array([lo[0], lo[1] + d, lo[2]]),
+               np.array([lo[0] + 0.04, lo[1] + d + 0.08, hi[2]]))  # a second, small fragment
+    exc = rep("exceeding", np.array([lo[0], hi[1], lo[2]]), np.array([hi[0], hi[1] + d, hi[2]]))
+    res = associate([strip, side, exc], IDX, source="r1", stamp=1.0)
+    # one story about the box (a move), not a move and a rival "missing" that would block it
+    assert [(e.kind, e.object_id) for e in res.events] == [(EventKind.MOVED, BOX)]
+    assert res.explained == 1
 
 
 def test_an_empty_box_with_its_content_missing_is_not_missing() -> None:

@@ -22,7 +22,7 @@ services:
   - name: mapper                            # scan/* -> map/delta, map/full
     settings: {resolution: 0.05, delta_period: 0.1, params: {fast: true}}
   - name: comparator                        # model vs map/delta -> cells
-    settings: {model_file: octodiff-demo/model.bt, period: 0.1}
+    settings: {model_file: octodiff-demo/model.bt, period: 0.05}
   - clusterer                               # cells -> changes
   # the planner: fleet-wide World Model (worldmodel/delta, worldmodel/state)
   - name: worldmodel

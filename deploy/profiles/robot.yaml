@@ -25,5 +25,5 @@ services:
   - name: mapper                            # scan/* -> map/delta, map/full
     settings: {resolution: 0.05, delta_period: 0.1, params: {fast: true}}
   - name: comparator                        # model vs map/delta -> cells
-    settings: {model_file: /var/lib/octodiff/model.bt, period: 0.1}
+    settings: {model_file: /var/lib/octodiff/model.bt, period: 0.05}
   - clusterer                               # cells -> changes (to the worldmodel)
