@@ -433,6 +433,14 @@ def _cam_figures(cam: dict[str, Any], handled: list[tuple[str, float, float, flo
     lat = [t0 - sent[k] for _, stamp, t0, _ in mine
            if 0 <= (k := frame_of(stamp, fps)) < len(sent)]
     out = [t - sent[k] for t, stamp in cam["out"] if 0 <= (k := frame_of(stamp, fps)) < len(sent)]
+    # per frame: the first message at the planner whose map held it (the periods show here)
+    at = sorted((t0, frame_of(stamp, fps)) for _, stamp, t0, _ in mine)
+    covered = np.maximum.accumulate(np.asarray([k for _, k in at], dtype=np.int64)) if at else \
+        np.zeros(0, np.int64)
+    first = np.searchsorted(covered, np.arange(len(sent)))  # index of the first covering msg
+    ok = first < len(at)
+    per_frame = (np.asarray([t for t, _ in at] + [np.nan])[first[ok]]
+                 - np.asarray(sent)[ok]).tolist()
     s = cam["services"]
     depth_in = s["ingest"]["keys"].get("camera/depth", {})
     scans_in = s["mapper"]["keys"].get("scan/depth", {})
@@ -463,6 +471,7 @@ def _cam_figures(cam: dict[str, Any], handled: list[tuple[str, float, float, flo
         "changes_published": s["clusterer"]["keys"].get("changes", {}).get("published", 0),
         "changes_at_planner": len(mine), "frame_to_planner": wm_bench._dist(lat),
         "frame_to_robot_out": wm_bench._dist(out),
+        "every_frame_to_planner": wm_bench._dist(per_frame),
         "router_bytes": cam["router_bytes"], "errors": sum(x["errors"] for x in s.values()),
         "updates": updates, "found_box": found,
     }
@@ -478,6 +487,8 @@ def figures(sc: Any, raw: dict[str, Any], main_cores: float) -> dict[str, Any]:
     handled = planner["handled"]
     cams = [_cam_figures(c, handled, planner["made"], planner["events"]) for c in raw["others"]]
     r.update({
+        # the listeners also hear the camera robots' updates
+        "listener_deltas_expected": r["listeners"] * len({(m[1], m[2]) for m in planner["made"]}),
         "reports_handled": sum(1 for h in handled if h[0] in names),
         "messages_handled": len(handled), "updates_from_reports": len(by_reports),
         "updates_from_cameras": sum(len(c["updates"]) for c in cams),
@@ -585,6 +596,9 @@ MEDIAN_COLUMNS: list[tuple[str, list[Any]]] = [
      [lambda r: _cams(r, lambda c: c["frame_to_robot_out"]["median"]),
       lambda r: _cams(r, lambda c: c["frame_to_planner"]["median"]),
       lambda r: _cams(r, lambda c: c["frame_to_planner"]["p99"])]),
+    ("every frame -> first changes covering it at the planner p50 / p99 ms (worst camera)",
+     [lambda r: _cams(r, lambda c: c["every_frame_to_planner"]["median"]),
+      lambda r: _cams(r, lambda c: c["every_frame_to_planner"]["p99"])]),
     ("cores per camera robot", [lambda r: _cams(r, lambda c: c["cores"], np.mean)]),
 ]
 

@@ -20,6 +20,7 @@ import sys
 import time
 from pathlib import Path
 
+import numba as nb
 import numpy as np
 
 from octodiff.common import octomap_reference as ref
@@ -29,7 +30,8 @@ from octodiff.common.occupancy_map import OccupancyMap
 
 ROOT = Path(__file__).resolve().parents[1]
 MAX_RANGE = 4.0
-MODES = ("exact", "fast", "discretize")
+# "exact 1 thread": the exact mode with numba on one thread, for the ratio per core
+MODES = ("exact", "exact 1 thread", "fast", "discretize")
 
 
 # A frame: (organised world cloud H x W x 3 with NaN holes, sensor origin, focal length px)
@@ -89,6 +91,16 @@ def _insert(m, frame, mode):  # type: ignore[no-untyped-def]
 
 
 def time_ours(frames, res, mode, repeats):  # type: ignore[no-untyped-def]
+    threads = nb.get_num_threads()
+    if mode == "exact 1 thread":
+        nb.set_num_threads(1)
+    try:
+        return _time_ours(frames, res, mode, repeats)
+    finally:
+        nb.set_num_threads(threads)
+
+
+def _time_ours(frames, res, mode, repeats):  # type: ignore[no-untyped-def]
     _insert(OccupancyMap(res), frames[0], mode)  # JIT warm-up
     times = []
     m = OccupancyMap(res)
@@ -207,8 +219,9 @@ def main() -> None:
 
 def markdown(rows, args, load_before, load_after):  # type: ignore[no-untyped-def]
     head = (f"`bench/mapping.py --frames {args.frames} --octomap-frames {args.octomap_frames} "
-            f"--repeats {args.repeats}`, {time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores, "
-            f"load average {load_before[0]:.2f} before / {load_after[0]:.2f} after.\n\n")
+            f"--repeats {args.repeats}`, {time.strftime('%Y-%m-%d')}, {os.cpu_count()} cores "
+            f"({nb.get_num_threads()} numba threads), load average {load_before[0]:.2f} before / "
+            f"{load_after[0]:.2f} after.\n\n")
     lines = ["| scene | res m | implementation | ms / frame | points / s | x OctoMap | "
              "agreement with OctoMap % | map + scratch MB |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:

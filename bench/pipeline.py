@@ -339,13 +339,14 @@ def summary(runs: list[dict[str, Any]]) -> str:
             ("`changes` msgs", lambda r: r["latency"]["changes"]["messages"])]
     out = ["| run | " + " | ".join(c for c, _ in cols) + " |",
            "|---" * (len(cols) + 1) + "|"]
+    def fmt(x: float) -> str:
+        return f"{x:.0f}" if x >= 10 or x.is_integer() else f"{x:.2f}"
+
     vals = [[float(f(r)) for _, f in cols] for r in runs]
     for i, v in enumerate(vals, 1):
-        out.append(f"| {i} | " + " | ".join(f"{x:.2f}" if x < 10 else f"{x:.0f}" for x in v)
-                   + " |")
+        out.append(f"| {i} | " + " | ".join(fmt(x) for x in v) + " |")
     med = np.median(np.asarray(vals), axis=0)
-    out.append("| **median** | " + " | ".join(f"{x:.2f}" if x < 10 else f"{x:.0f}"
-                                             for x in med) + " |")
+    out.append("| **median** | " + " | ".join(fmt(float(x)) for x in med) + " |")
     return "\n".join(out)
 
 

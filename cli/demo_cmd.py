@@ -11,7 +11,8 @@
    ``worldmodel`` and ``viz`` (saving ``demo.rrd``).
 4. The *target* sweep of the changed scene is published as ``camera/depth`` + ``tf`` and
    flows ingest -> mapper -> comparator -> clusterer -> worldmodel; changes are shown on the
-   terminal (stderr) as they arrive.
+   terminal (stderr) as they arrive. The arm then swings back over the end of its sweep
+   (the planner confirms a change only when it is seen in more than one comparison cycle).
 5. When the clusters of the map holding every frame have arrived, the services stop and ONE
    JSON line goes to stdout: ``{"changes": [...], "worldmodel_revision": n, "rrd": path,
    ...}``.
@@ -26,6 +27,7 @@ import logging
 import socket
 import threading
 import time
+from collections import deque
 from pathlib import Path
 from typing import Annotated, Any
 
@@ -40,10 +42,10 @@ def _free_port() -> int:
         return int(s.getsockname()[1])
 
 
-#: frames at the final pose after the sweep, paced over DWELL_WALL_S of wall time (several
-#: comparison cycles: the World Model's confirmation needs a change seen more than once)
-DWELL_FRAMES = 8
-DWELL_WALL_S = 2.0
+#: frames of the sweep's end replayed backwards after it (the arm looking again), paced
+#: over DWELL_WALL_S of wall time: several comparison cycles, as confirmation needs
+DWELL_FRAMES = 12
+DWELL_WALL_S = 3.0
 
 
 #: one sweep sees each box in only a few comparison cycles (the planner's default asks for
@@ -187,9 +189,11 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
                                             static=True)), encoding=enc)
         static = {(t.parent, t.child) for t in traj.static_transforms()}
         n, first_stamp, last = 0, None, None
+        tail: deque[Any] = deque(maxlen=DWELL_FRAMES)
         for f in seq:
             first_stamp = f.stamp if first_stamp is None else first_stamp
             last = f
+            tail.append(f)
             moving = tuple(t for t in f.transforms if (t.parent, t.child) not in static)
             session.put(rk.tf, encode(TFMessage(transforms=moving)), encoding=enc)
             session.put(rk.depth, encode(DepthImage(stamp=f.stamp, frame_id="camera",
@@ -197,17 +201,16 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
                         encoding=enc)
             n += 1
         assert last is not None and first_stamp is not None
-        # the robot then holds still at its last pose for a moment, as a real one would
-        # before leaving: the World Model confirms only changes seen over time
+        # the arm then swings back over the end of its sweep, as a robot looks again before
+        # it leaves: the World Model confirms only changes seen more than once
         dt = (last.stamp - first_stamp) / max(n - 1, 1)
-        for i in range(1, DWELL_FRAMES + 1):
+        for i, f in enumerate(reversed(tail), start=1):
             stamp = last.stamp + i * dt
-            moving = tuple(t.model_copy(update={"stamp": stamp}) for t in last.transforms
+            moving = tuple(t.model_copy(update={"stamp": stamp}) for t in f.transforms
                            if (t.parent, t.child) not in static)
             session.put(rk.tf, encode(TFMessage(transforms=moving)), encoding=enc)
             session.put(rk.depth, encode(DepthImage(stamp=stamp, frame_id="camera",
-                                                    depth=last.depth,
-                                                    intrinsics=last.intrinsics)),
+                                                    depth=f.depth, intrinsics=f.intrinsics)),
                         encoding=enc)
             n += 1
             time.sleep(DWELL_WALL_S / DWELL_FRAMES)

@@ -114,13 +114,13 @@ def _walk(scratch, idx, idx_end, n_end, n_free, flen, tD, dD, sD, tA, dA, sA, tB
     while n < MAX_STEPS:
         if _d_first(tD, tA, tB, DA, DB):
             tD += dD
-            u += np.uint64(sD)
+            u += uD
         elif _first(tA, tB, AB):
             tA += dA
-            u += np.uint64(sA)
+            u += uA
         else:
             tB += dB
-            u += np.uint64(sB)
+            u += uB
         if n == n_end and u == u_end:
             return
         if min(min(tD, tA), tB) > flen:

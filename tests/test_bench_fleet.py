@@ -30,6 +30,8 @@ def test_bench_fleet_quick_run_delivers_reports_and_frames() -> None:
     assert r["updates_from_reports"] == r["updates_expected"] >= 1
     assert r["never"] == 0 and r["latency"]["n"] > 0
     assert 0 < r["latency"]["median"] <= r["latency"]["max"] < math.inf
+    # the robot without a replica heard every delta (the camera's update too)
+    assert r["listeners"] == 1 and r["listener_deltas"] == r["listener_deltas_expected"] > 0
     # the camera robot: 4 s at 30 fps, each frame integrated, each changes message handled
     (c,) = r["cameras"]
     assert c["frames_sent"] == 120 and c["lost_in_zenoh"] == 0
@@ -38,6 +40,7 @@ def test_bench_fleet_quick_run_delivers_reports_and_frames() -> None:
     lat = c["frame_to_planner"]
     assert lat["n"] == c["changes_at_planner"]
     assert 0 < lat["median"] <= lat["p99"] <= lat["max"] < math.inf
+    assert c["every_frame_to_planner"]["n"] == 120  # the last message covers the last frame
     # depth frames (~150 kB each) stay on the robot: only changes, pose, tokens cross
     assert c["router_bytes"] is not None and c["router_bytes"][0] < 1_000_000
     assert c["found_box"], c["updates"]

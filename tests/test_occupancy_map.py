@@ -342,3 +342,107 @@ def test_exact_agreement_on_ray_casting_edge_cases(kind: str) -> None:
             ref.insert(tree, pts, origin, max_range)
             ours.insert_point_cloud(pts, origin, max_range)
         assert leaf_dict(ours.leaves()) == leaf_dict(ref.tree_leaves(tree))
+
+
+def test_scan_traced_in_slabs_matches_octomap(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A scan whose box exceeds the scratch limit is traced in z slabs: rays that start or end
+    in another slab must still mark their cells in this one. Exact mode against OctoMap, fast
+    mode against itself unsliced."""
+    import octodiff.common.occupancy_map as om
+
+    rng = np.random.default_rng(7)
+    pts, origin = rng.uniform(-2, 2, (3000, 3)), np.array([0.01, 0.02, -1.5])
+    tree = ref.new_tree(0.05)
+    ref.insert(tree, pts, origin, 3.0)
+    intr = Intrinsics.kinect_qvga()
+    depth = (1500 + 600 * rng.random((intr.height, intr.width))).astype(np.uint16)
+    pose = np.eye(4)
+    pose[:3, 3] = [0.1, 0.2, 0.3]
+    whole = OccupancyMap(0.05)
+    whole.insert_depth_image(depth, intr, pose, 1000.0, 3.0, fast=True)
+
+    calls: list[int] = []
+    for name in ("mark_scan", "mark_depth_fast"):
+        kernel = getattr(om, name)
+        monkeypatch.setattr(om, name, lambda *a, _k=kernel: calls.append(1) or _k(*a))
+    monkeypatch.setattr(om, "SCRATCH_LIMIT_BYTES", 40 * 40 * 16)
+    ours = OccupancyMap(0.05)
+    ours.insert_point_cloud(pts, origin, 3.0)
+    assert len(calls) > 4, "the scan should have been traced in several slabs"
+    assert leaf_dict(ours.leaves()) == leaf_dict(ref.tree_leaves(tree))
+    calls.clear()
+    sliced = OccupancyMap(0.05)
+    sliced.insert_depth_image(depth, intr, pose, 1000.0, 3.0, fast=True)
+    assert len(calls) > 4
+    assert leaf_dict(sliced.leaves()) == leaf_dict(whole.leaves())
+
+
+def test_check_free_steps_stay_within_the_ray_length() -> None:
+    """`_walk` skips the end and length tests for the steps `_crossings_within` counts, so
+    that count must never exceed the crossings OctoMap's repeated sums put within the ray's
+    length, also for lengths that fall exactly on a crossing. And it must be tight, or the
+    tests run anyway."""
+    from octodiff.common.raycast import _crossings_within
+
+    rng = np.random.default_rng(11)
+    n = 3000
+    for res in (0.003, 0.02, 0.05, 0.1):
+        d = rng.uniform(-1, 1, n)
+        d[np.abs(d) < 1e-3] = 0.3
+        delta = res / np.abs(d)
+        t0 = rng.uniform(-1e-12, 1.0, n) * delta
+        steps = rng.integers(0, 1500, n)
+        # lengths exactly on a repeated-sum crossing, and just either side of one
+        t = t0.copy()
+        on = np.empty(n)
+        for k in range(int(steps.max()) + 1):
+            on[steps == k] = t[steps == k]
+            t = t + delta
+        lengths = np.concatenate([on, np.nextafter(on, -np.inf), np.nextafter(on, np.inf),
+                                  rng.uniform(0, 40, n)])
+        t0s, ds, deltas = np.tile(t0, 4), np.tile(d, 4), np.tile(delta, 4)
+        exact = np.zeros(lengths.size, dtype=np.int64)
+        t = t0s.copy()
+        live = t <= lengths
+        while live.any():
+            exact += live
+            t = t + deltas
+            live = t <= lengths
+        bound = np.array([_crossings_within(a, b, c, 1.0 / res) for a, b, c in
+                          zip(t0s, ds, lengths, strict=True)])
+        assert (bound <= exact).all()
+        assert (bound >= exact - 1).all()
+
+
+def test_exact_scan_kernel_matches_the_per_ray_dda() -> None:
+    """`mark_scan` (rays set up in vectorised chunks, spread over tasks, check-free steps)
+    marks the same scratch cells as tracing each ray on its own and then marking the hits,
+    on rays of every kind: all directions, axis-aligned, clipped, zero length, end cell =
+    origin cell, more rays than one round of chunks over all tasks."""
+    from octodiff.common import raycast as rc
+
+    rng = np.random.default_rng(5)
+    res, n = 0.05, rc.CHUNK * rc.TASKS + 1500
+    pts = rng.normal(0, 1.5, (n, 3))
+    axis = rng.integers(0, 3, n // 8)
+    pts[: n // 8] = 0.0
+    pts[np.arange(n // 8), axis] = rng.uniform(-2, 2, n // 8)
+    origin = np.array([0.012, -0.031, 0.027])
+    pts[n // 8 : n // 8 + 40] = origin  # zero length
+    pts[n // 8 + 40 : n // 8 + 80] = origin + 0.004  # ends in the origin's cell
+    pts = pts.astype(np.float32)
+    o = origin.astype(np.float32)
+    for max_range in (-1.0, 2.0):
+        kept, _, _, kmin, kmax = rc.prepare_scan(pts, o, max_range, res)
+        k0 = (kmin >> 3) << 3
+        dims = ((kmax >> 3) << 3) + 8 - k0
+        ours = np.zeros(int(dims.prod()), dtype=np.uint8)
+        rc.mark_scan(kept, o, max_range, res, ours, k0, dims)
+        want = np.zeros_like(ours)
+        hit = np.zeros(kept.shape[0], dtype=np.bool_)
+        for i, p in enumerate(kept):
+            ex, ey, ez, hit[i] = rc._clip_to_range(o[0], o[1], o[2], p[0], p[1], p[2], max_range)
+            rc._trace_free_from(o[0], o[1], o[2], ex, ey, ez, 0.0, res, 1.0 / res, want, k0, dims)
+        rc._mark_hits(kept, hit, 1.0 / res, want, k0, dims)
+        assert (want == 1).sum() > 1000 and (want == 2).sum() > 100
+        np.testing.assert_array_equal(ours, want)
