@@ -5,9 +5,9 @@ The service (scope ``worldmodel``):
 * loads the model from its store (``store``: SQLite, WAL; recovery after a crash or restart
   with nothing acknowledged lost) or, for a new store, from ``worldmodel_file`` (a scene
   graph JSON document, :mod:`octodiff.common.scene_graph`);
-* listens to every robot's ``changes``: per message, :func:`associate` turns the clusters
-  into object observations, the :class:`Confirmer` keeps those that persist and agree, and
-  :meth:`WorldModel.accept` applies the merge rule; each accepted update is **written to the
+* listens to every robot's ``changes``: per message, the :class:`~octodiff.common.planner.Planner`
+  associates the clusters with objects, confirms what persists and agrees and applies the
+  merge rule; each accepted update is **written to the
   store before it is announced** on ``worldmodel/delta``; one the store cannot take (disk
   full, I/O error) is dropped and the model goes back to the stored revision (metrics
   ``store_errors``, ``updates_dropped``);
@@ -38,21 +38,17 @@ from typing import Any
 
 import numpy as np
 import zenoh
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import Field
 
 from octodiff.common import keys as K
-from octodiff.common.association import AssociationParams, WorldIndex, associate
 from octodiff.common.change_messages import ChangeReports
 from octodiff.common.codec import DecodeError, decode
-from octodiff.common.confirmation import ConfirmationParams, Confirmer
 from octodiff.common.keys import WorldModelKeys
 from octodiff.common.messages import RobotPose
+from octodiff.common.planner import Planner, WorldModelParams, notifications_for
 from octodiff.common.scene_graph import SceneGraph
-from octodiff.common.worldmodel import Rejection, WorldModel
+from octodiff.common.worldmodel import WorldModel
 from octodiff.common.worldmodel_messages import (
-    EventKind,
-    Notification,
-    ObjectEvent,
     WorldModelDelta,
     WorldModelState,
     WorldModelUpdate,
@@ -61,37 +57,7 @@ from octodiff.common.worldmodel_store import WorldModelStore
 from octodiff.services.base import Service, ServiceSettings
 
 __all__ = ["WorldModelParams", "WorldModelReplica", "WorldModelService",
-           "WorldModelSettings", "notifications_for"]
-
-
-class WorldModelParams(BaseModel):
-    """Live thresholds of association and confirmation."""
-
-    model_config = ConfigDict(frozen=True, extra="forbid")
-
-    min_confidence: float = Field(0.0, ge=0.0, le=1.0)
-    margin: float = Field(0.05, ge=0.0)
-    fit: float = Field(0.5, gt=0.0, le=1.0)
-    min_observations: int = Field(3, ge=1)
-    min_seconds: float = Field(1.0, ge=0.0)
-    expire_seconds: float = Field(10.0, gt=0.0)
-    person_motion: float = Field(0.5, gt=0.0)
-    still_radius: float = Field(0.25, gt=0.0)
-    agree_tolerance: float = Field(0.1, gt=0.0)
-    move_tolerance: float = Field(0.02, ge=0.0)
-    #: a pallet moved farther than this is out of its area (a notification)
-    pallet_area: float = Field(0.2, ge=0.0)
-    #: a robot's poses this recent (sensor time) explain clusters as that robot
-    robot_trail_seconds: float = Field(10.0, ge=0.0)
-
-    def association(self) -> AssociationParams:
-        return AssociationParams(margin=self.margin, fit=self.fit)
-
-    def confirmation(self) -> ConfirmationParams:
-        return ConfirmationParams(
-            min_observations=self.min_observations, min_seconds=self.min_seconds,
-            expire_seconds=self.expire_seconds, person_motion=self.person_motion,
-            still_radius=self.still_radius, agree_tolerance=self.agree_tolerance)
+           "WorldModelSettings", "notifications_for"]  # the first and last from common.planner
 
 
 class WorldModelSettings(ServiceSettings):
@@ -107,51 +73,6 @@ class WorldModelSettings(ServiceSettings):
     compact_every: int = Field(10_000, ge=0)
 
 
-def _in_footprint(graph: SceneGraph, node_id: str, xy: tuple[float, float]) -> bool:
-    """Is ``xy`` inside the node's world footprint polygon (even-odd rule)?"""
-    poly = graph.world_footprint(node_id)
-    if poly is None:
-        return False
-    x, y = xy
-    px, py = poly[:, 0], poly[:, 1]
-    qx, qy = np.roll(px, -1), np.roll(py, -1)
-    crosses = ((py > y) != (qy > y)) & (x < (qx - px) * (y - py) / np.where(
-        qy == py, 1e-12, qy - py) + px)
-    return bool(np.count_nonzero(crosses) % 2)
-
-
-def notifications_for(event: ObjectEvent, graph: SceneGraph, revision: int | None,
-                      pallet_area: float = 0.2) -> list[Notification]:
-    """What an operator should hear about ``event`` (applied at ``revision``)."""
-    out: list[Notification] = []
-
-    def say(kind: str, severity: str, text: str) -> None:
-        out.append(Notification.model_validate({
-            "stamp": event.last_seen, "severity": severity, "kind": kind, "text": text,
-            "object_id": event.object_id, "position": event.center,
-            "sources": event.sources, "revision": revision}))
-
-    name, k = event.name, event.kind
-    if k is EventKind.PERSON:
-        say("person_seen", "info", f"person near ({event.center[0]:.1f}, "
-            f"{event.center[1]:.1f}): not written into the World Model")
-    elif name == "pallet" and k is EventKind.MISSING:
-        say("pallet_missing", "warning", event.describe())
-    elif name == "pallet" and k is EventKind.MOVED and event.delta is not None \
-            and float(np.hypot(event.delta[0], event.delta[1])) > pallet_area:
-        say("pallet_out_of_area", "warning", event.describe() + " (outside its area)")
-    elif name == "rack" and k is EventKind.MOVED:
-        say("rack_nudged", "warning", event.describe())
-    elif name == "rack" and k is EventKind.MISSING:
-        say("rack_missing", "alert", event.describe())
-    elif k is EventKind.OBSTACLE:
-        aisles = [n.id for n in graph.of_name("aisle")
-                  if _in_footprint(graph, n.id, (event.center[0], event.center[1]))]
-        if aisles:
-            say("obstacle_in_aisle", "alert", event.describe() + f" in {aisles[0]}")
-    return out
-
-
 class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
     name = "worldmodel"
     Settings = WorldModelSettings
@@ -164,23 +85,21 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         s, p = self.settings, self.params
         self.store = WorldModelStore(s.store) if s.store else None
         if self.store is not None and not self.store.empty():
-            self.wm = self.store.load(history=s.history, move_tolerance=p.move_tolerance)
+            wm = self.store.load(history=s.history, move_tolerance=p.move_tolerance)
             self.last_stamp = self.store.robots()
-            self.log.info("recovered World Model at revision %d from %s", self.wm.revision,
+            self.log.info("recovered World Model at revision %d from %s", wm.revision,
                           s.store)
         else:
             graph = SceneGraph.load(s.worldmodel_file)[0] if s.worldmodel_file else SceneGraph()
-            self.wm = WorldModel(graph, fleet=s.fleet, history=s.history,
-                                 move_tolerance=p.move_tolerance)
+            wm = WorldModel(graph, fleet=s.fleet, history=s.history,
+                            move_tolerance=p.move_tolerance)
             self.last_stamp = {}
             if self.store is not None:
-                self.store.initialise(self.wm)
-        self.wm.fleet = s.fleet
-        self.confirmer = Confirmer(p.confirmation())
+                self.store.initialise(wm)
+        wm.fleet = s.fleet
+        self.planner = Planner(wm, p)
         self.store_errors = self.updates_dropped = 0
-        self._compacted = self.wm.revision  # revision of the last compaction (or start)
-        self._index: tuple[int, WorldIndex] | None = None
-        self.rejected: Counter[str] = Counter()
+        self._compacted = wm.revision  # revision of the last compaction (or start)
         self.delta_key, self.notify_key = wk.delta, wk.notify
         self.declare_publisher(self.delta_key)
         self.declare_publisher(self.notify_key)
@@ -191,9 +110,16 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         self.queryable(wk.state, self.on_state)
         self.set_metric("revision", self.wm.revision)
 
+    @property
+    def wm(self) -> WorldModel:
+        return self.planner.wm
+
+    @property
+    def rejected(self) -> Counter[str]:
+        return self.planner.rejected
+
     def on_params(self, old: WorldModelParams, new: WorldModelParams) -> None:
-        self.confirmer.params = new.confirmation()
-        self.wm.move_tolerance = new.move_tolerance
+        self.planner.set_params(new)
 
     def on_pose(self, msg: RobotPose, key: str) -> None:
         trail = self.poses.setdefault(msg.robot, deque(maxlen=1024))
@@ -215,54 +141,23 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
                 out[name] = (np.array([b[0] for b in recent]), np.array([b[1] for b in recent]))
         return out
 
-    def index(self) -> WorldIndex:
-        if self._index is None or self._index[0] != self.wm.revision:
-            self._index = (self.wm.revision, WorldIndex.of(self.wm.graph))
-        return self._index[1]
-
-    def _carry_index(self, before: SceneGraph, u: WorldModelUpdate) -> None:
-        """Patch the index over update ``u`` when it allows (a state or fill change), so
-        the next message does not rebuild it (~10 ms, at every revision)."""
-        if self._index is not None and self._index[0] == u.revision - 1:
-            idx = self._index[1].patched(before, self.wm.graph, u.nodes)
-            self._index = None if idx is None else (u.revision, idx)
-
     def on_changes(self, msg: ChangeReports, key: str) -> None:
         source = msg.source or K.parse_key(key).scope
         if msg.stamp <= self.last_stamp.get(source, -np.inf):
             self.rejected["duplicate_message"] += 1
             self.set_metric("duplicate_messages", self.rejected["duplicate_message"])
             return
-        p, s = self.params, self.settings
-        reports = [r for r in msg.changes if r.confidence >= p.min_confidence]
-        res = associate(reports, self.index(), source=source, stamp=msg.stamp,
-                        robots=self.robot_boxes(source, msg.stamp), params=p.association())
-        confirmed = self.confirmer.observe(source, msg.stamp, res.events)
+        s = self.settings
+        out = self.planner.cycle(source, msg.stamp, msg.changes,
+                                 robots=self.robot_boxes(source, msg.stamp), now=time.time(),
+                                 persist=self._stored if self.store is not None else None)
         self.log.debug("%s @%.3f: %d reports -> %s -> %d confirmed", source, msg.stamp,
-                       len(reports), [f"{e.kind.value}:{e.object_id}" for e in res.events],
-                       len(confirmed))
-        confirmed.sort(key=lambda e: (e.last_seen, e.sources, e.kind.value,
-                                      e.object_id or ""))
-        updates: list[WorldModelUpdate] = []
-        notes: list[Notification] = []
-        now = time.time()
-        for e in confirmed:
-            if e.kind is EventKind.PERSON:
-                notes += notifications_for(e, self.wm.graph, None, p.pallet_area)
-                self.rejected["person"] += 1
-                continue
-            before = self.wm.graph  # accept() writes a new graph, this one stays as it was
-            u = self.wm.accept(e, stamp=now)
-            if isinstance(u, Rejection):
-                self.rejected[u.reason] += 1
-                self.log.debug("rejected %s %s: %s", e.kind.value, e.object_id, u.detail)
-                continue
-            self._carry_index(before, u)
-            if self.store is not None and not self._stored(u):  # durable before announced
-                break
-            updates.append(u)
-            notes += notifications_for(e, self.wm.graph, u.revision, p.pallet_area)
-            self.log.info("rev %d: %s", u.revision, e.describe())
+                       len(msg.changes), [f"{e.kind.value}:{e.object_id}" for e in out.events],
+                       len(out.confirmed))
+        updates, notes = out.updates, out.notifications
+        for u in updates:
+            if u.event is not None:
+                self.log.info("rev %d: %s", u.revision, u.event.describe())
         self.last_stamp[source] = msg.stamp
         if self.store is not None:
             try:
@@ -282,7 +177,7 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         for n in notes:
             self.publish(self.notify_key, n)
         self.set_metric("revision", self.wm.revision)
-        self.set_metric("confirmed", sum(1 for _ in confirmed))
+        self.set_metric("confirmed", len(out.confirmed))
         for reason, n in self.rejected.items():
             self.set_metric(f"rejected_{reason}", n)
 
@@ -301,11 +196,10 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         self.updates_dropped += 1
         self.set_metric("updates_dropped", self.updates_dropped)
         # SQLite rolled the failed commit back (reopening could fail too: it writes)
-        self.wm = self.store.load(history=self.settings.history,
-                                  move_tolerance=self.params.move_tolerance)
-        self.wm.fleet = self.settings.fleet
-        self._index = None
-        self.confirmer = Confirmer(self.params.confirmation())
+        wm = self.store.load(history=self.settings.history,
+                             move_tolerance=self.params.move_tolerance)
+        wm.fleet = self.settings.fleet
+        self.planner.reset(wm)
         self.set_metric("revision", self.wm.revision)
         return False
 

@@ -13,8 +13,8 @@ driven through the situation scene as the live pipeline would see it (:func:`dri
   other robots' boxes over the planner's robot trail (their poses up to that stamp, as the
   worldmodel service keeps them from ``pose`` messages), then to a :class:`Confirmer`;
   confirmed events are applied with :meth:`WorldModel.accept` and turned into operator
-  notifications with :func:`notifications_for`, as the worldmodel service does
-  (:class:`Planner`).
+  notifications with :func:`notifications_for`: the worldmodel service's own
+  :class:`~octodiff.common.planner.Planner`, without the transport.
 
 The World Model starts as :func:`~.world_model.world_model_of` the base scene (same ids).
 What should come out is derived from the pair's ground truth (:func:`expectation_of`), and
@@ -45,21 +45,19 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from octodiff.common.association import WorldIndex, associate
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_detection import cluster_changes, compare_maps
 from octodiff.common.change_report import ChangeReport, ComparisonParams
-from octodiff.common.confirmation import Confirmer
 from octodiff.common.occupancy_map import OccupancyMap
+from octodiff.common.planner import CycleOutcome, Planner, WorldModelParams, notifications_for
 from octodiff.common.regions import SearchRegion
-from octodiff.common.worldmodel import Rejection, WorldModel
+from octodiff.common.worldmodel import WorldModel
 from octodiff.common.worldmodel_messages import (
     EventKind,
     Notification,
     ObjectEvent,
     WorldModelUpdate,
 )
-from octodiff.services.worldmodel import WorldModelParams, notifications_for
 from octodiff.sim_feeds.camera import Frame, NoiseConfig, PoseErrorConfig, render_sequence
 from octodiff.sim_feeds.scenarios import (
     PairSpec,
@@ -72,7 +70,7 @@ from octodiff.sim_feeds.scene import ObjectKind, Scene
 from octodiff.sim_feeds.world_model import world_model_of
 
 __all__ = ["Expectation", "SituationConfig", "SituationResult", "SituationRun", "drive",
-           "expectation_of", "judge", "markdown_table", "model_map", "Planner", "robot_boxes",
+           "expectation_of", "judge", "markdown_table", "model_map", "robot_boxes",
            "run_situations"]
 
 F64 = npt.NDArray[np.float64]
@@ -262,43 +260,13 @@ def _overlaps(r: ChangeReport, lo: F64, hi: F64) -> bool:
     return bool(np.all(np.minimum(b, hi) > np.maximum(a, lo)))
 
 
-class Planner:
-    """The worldmodel service's handling of one robot's ``changes`` (association,
-    confirmation, merge rule, notifications), without the transport; results go to ``run``."""
-
-    def __init__(self, wm: WorldModel, run: SituationRun,
-                 params: WorldModelParams | None = None) -> None:
-        self.wm, self.run = wm, run
-        self.params = params or WorldModelParams()
-        self.confirmer = Confirmer(self.params.confirmation())
-        self._index: tuple[int, WorldIndex] | None = None
-
-    def index(self) -> WorldIndex:
-        if self._index is None or self._index[0] != self.wm.revision:
-            self._index = (self.wm.revision, WorldIndex.of(self.wm.graph))
-        return self._index[1]
-
-    def cycle(self, reports: Sequence[ChangeReport], stamp: float,
-              robots: dict[str, tuple[F64, F64]] | None = None) -> None:
-        p, out = self.params, self.run
-        res = associate([r for r in reports if r.confidence >= p.min_confidence],
-                        self.index(), source=ROBOT, stamp=stamp, robots=robots,
-                        params=p.association())
-        for e in res.events:
-            out.observed.setdefault(e.object_id or f"new {e.name}", Counter())[e.kind.value] += 1
-        confirmed = self.confirmer.observe(ROBOT, stamp, res.events)
-        confirmed.sort(key=lambda e: (e.last_seen, e.sources, e.kind.value, e.object_id or ""))
-        for e in confirmed:
-            if e.kind is EventKind.PERSON:
-                out.notifications += notifications_for(e, self.wm.graph, None, p.pallet_area)
-                out.rejected["person"] += 1
-                continue
-            u = self.wm.accept(e, stamp=stamp)
-            if isinstance(u, Rejection):
-                out.rejected[u.reason] += 1
-                continue
-            out.updates.append(u)
-            out.notifications += notifications_for(e, self.wm.graph, u.revision, p.pallet_area)
+def _record(run: SituationRun, out: CycleOutcome, planner: Planner) -> None:
+    """Add one planner cycle's outcome to ``run``."""
+    for e in out.events:
+        run.observed.setdefault(e.object_id or f"new {e.name}", Counter())[e.kind.value] += 1
+    run.updates += out.updates
+    run.notifications += out.notifications
+    run.rejected = Counter(planner.rejected)
 
 
 def robot_boxes(scene: Scene, t: float, trail: float = 10.0
@@ -327,7 +295,7 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
     cp = ComparisonParams(search_region=None if search_region is None
                           else SearchRegion.model_validate(list(search_region)))
     out = SituationRun()
-    planner = Planner(wm, out, params)
+    planner = Planner(wm, params)
     live = OccupancyMap(cfg.resolution)
     t0 = time.perf_counter()
     for f in _frames(scene, sensor, cfg, cfg.frames, name or scene.name):
@@ -345,8 +313,9 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
             out.evidence_cycles += 1
         if on_cycle is not None:
             on_cycle(f.stamp, reports)
-        planner.cycle(reports, f.stamp,
-                      robot_boxes(scene, f.stamp, planner.params.robot_trail_seconds))
+        _record(out, planner.cycle(
+            ROBOT, f.stamp, reports, now=f.stamp,
+            robots=robot_boxes(scene, f.stamp, planner.params.robot_trail_seconds)), planner)
         t0 = time.perf_counter()
         out.compare_s += t0 - t1
     out.render_s += time.perf_counter() - t0
