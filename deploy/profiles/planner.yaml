@@ -10,9 +10,11 @@ zenoh_config: ../zenoh/server.json5
 restart: {policy: on-failure, initial_backoff: 0.5, max_backoff: 30, stable_after: 10}
 services:
   # scene graph: merges every robot's changes, publishes worldmodel/delta, answers
-  # worldmodel/state. Set `store: worldmodel.sqlite` (OCTODIFF_STORE) to keep it across
-  # restarts and `worldmodel_file: ...` for the initial scene graph of a new store.
-  - worldmodel
+  # worldmodel/state. Durable by default (SQLite, WAL; OCTODIFF_STORE overrides the path;
+  # the systemd unit's StateDirectory is /var/lib/octodiff). `worldmodel_file` is the
+  # initial scene graph of a new store (`octodiff worldmodel sample|from-scene|export`).
+  - name: worldmodel
+    settings: {store: /var/lib/octodiff/worldmodel.sqlite}
   # The Rerun bridge subscribes one robot's scan/depth (~18 MB/s at 30 fps VGA) and
   # map/delta, which then cross the router from that robot: enable it while debugging.
   # - name: viz

@@ -23,7 +23,8 @@ restart: {policy: on-failure, initial_backoff: 0.5, max_backoff: 30, stable_afte
 services:
   - ingest                                  # camera/depth + tf -> scan/depth
   - name: mapper                            # scan/* -> map/delta, map/full
-    settings: {resolution: 0.05, delta_period: 0.1, params: {fast: true}}
+    settings: {resolution: 0.05, delta_period: 0.1, params: {fast: true},
+               snapshot_file: /var/lib/octodiff/map.ot}
   - name: comparator                        # model vs map/delta -> cells
     settings: {model_file: /var/lib/octodiff/model.bt, period: 0.05}
   - clusterer                               # cells -> changes (to the worldmodel)

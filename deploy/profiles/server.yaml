@@ -12,8 +12,11 @@ router:
 restart: {policy: on-failure, initial_backoff: 0.5, max_backoff: 30, stable_after: 10}
 services:
   # scene graph: merges every robot's changes, publishes worldmodel/delta, answers
-  # worldmodel/state. `objects_file: objects.yaml` gives it the initial objects.
-  - worldmodel
+  # worldmodel/state. Durable by default (SQLite, WAL; OCTODIFF_STORE overrides the path;
+  # the systemd unit's StateDirectory is /var/lib/octodiff). `worldmodel_file` is the
+  # initial scene graph of a new store (`octodiff worldmodel sample|from-scene|export`).
+  - name: worldmodel
+    settings: {store: /var/lib/octodiff/worldmodel.sqlite}
   # Rerun bridge: one robot's pipeline (set its `robot`) plus the World Model, served on
   # Rerun's gRPC port (view with `rerun --connect rerun+http://SERVER:9876/proxy`).
   - name: viz
