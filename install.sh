@@ -11,6 +11,8 @@ extras=""
 
 # open3d needs libusb and libgomp at import time; venv needs python3-venv on Debian.
 sys_pkgs=(libusb-1.0-0 libgomp1 python3-venv python3-pip)
+# the tests make certificates (openssl) and read socket counters (ss, from iproute2)
+[ -n "$extras" ] && sys_pkgs+=(openssl iproute2)
 missing=()
 for p in "${sys_pkgs[@]}"; do
     dpkg -s "$p" >/dev/null 2>&1 || missing+=("$p")

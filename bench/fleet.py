@@ -2,7 +2,7 @@
 time; what the planner delivers, drops and spends, and how long updates take.
 
     .venv/bin/python bench/fleet.py [--robots 10,50,100] [--seconds 20] [--cameras 2]
-        [--camera qvga|vga] [--camera-threads 0] [--omp-wait passive|active] [--fps 30]
+        [--camera qvga|vga] [--camera-threads 0] [--omp-wait passive|unset|active] [--fps 30]
         [--sweep 6] [--rate 2] [--change-period 20]
         [--procs 2] [--replicas 10] [--repeats 1] [--quick] [--markdown | --json]
 
@@ -17,22 +17,24 @@ fan-out stays; the simulation's serial replica decoding does not, see that bench
 
 Plus ``--cameras`` (default 2) **camera robots**, each a process of its own with ONE client
 session of the router carrying its ingest, mapper, comparator and clusterer in threads, with
-the settings of ``deploy/profiles/robot.yaml`` (as ``octodiff up robot --threads`` runs them:
-mapper fast mode 0.05 m, delta period 0.1 s, comparator period 0.1 s). Camera robot ``c``
-works in front of rack ``c + 1`` of the sim supermarket (the scene the planner's World Model
-describes) with the rack's most visible box taken away: its model map is the full scene's
-sweep (``bench/pipeline.py``'s ``build_model_map``), its feed a ``--sweep`` s recording of
-the changed scene (``record_sweep``, Kinect noise) that its own "camera driver" thread
-puts on ``camera/depth`` + ``tf`` at ``--fps``, looped and re-stamped, on the same session.
-So camera traffic stays on the robot (nothing behind the router subscribes it) and only
-``changes`` and ``pose`` cross to the planner; the bytes each camera robot exchanged with
-the router are read from the kernel (``ss -ti``) to show it. The boxes of the camera racks are
-left out of the report robots' changes, so the camera robots' "box missing" is theirs.
+the settings of ``deploy/profiles/robot.yaml`` (as ``octodiff up robot --threads`` runs them,
+but with the map in memory only: no snapshot file), numba's kernels on ``--camera-threads``
+threads that wait passively (``--omp-wait``). Camera robot ``c`` works in front of rack
+``c + 1`` of the sim supermarket (the scene the planner's World Model describes) with the
+rack's most visible box taken away: its model map is the full scene's sweep
+(``bench/pipeline.py``'s ``build_model_map``), its feed a ``--sweep`` s recording of the
+changed scene (``record_sweep``, Kinect noise) that its own "camera driver" thread puts on
+``camera/depth`` + ``tf`` at ``--fps``, looped and re-stamped, on the same session. So camera
+traffic stays on the robot (nothing behind the router subscribes it) and only ``changes`` and
+``pose`` cross to the planner; the bytes each camera robot exchanged with the router are read
+from the kernel (``ss -ti``) to show it. The boxes of the camera racks are left out of the
+report robots' changes, so the camera robots' "box missing" is theirs.
 
 Measured, on one clock (``CLOCK_MONOTONIC``, shared by the processes of the machine):
 
-* **reports**: sent by the report robots, handled by the planner, dropped from its queue,
-  decode errors; the difference sent - handled is what Zenoh lost;
+* **reports**: sent by the report robots and handled by the planner; of all ``changes``
+  messages (reports and cameras'), those evicted from the planner's queue, those it could
+  not decode, and those put but never received by its subscriber (lost in Zenoh);
 * **planner**: CPU of its process (CPU seconds / wall seconds, cores), wall time per
   ``changes`` message (every source);
 * **report -> replica**: from the put of the report that confirmed an update to each other
@@ -40,12 +42,14 @@ Measured, on one clock (``CLOCK_MONOTONIC``, shared by the processes of the mach
 * **frames** per camera robot: put by its driver, integrated by its mapper, lost on the way
   (Zenoh, queue evictions, no pose), the rate integrated, how long the pipeline needed after
   the stream stopped to finish its backlog, and its process CPU;
-* **frame -> changes at the planner**: for every camera ``changes`` message the planner
-  handled, the start of its handler minus the put time of the newest frame its map held
-  (the message's stamp), p50 / p99; and the updates the camera robots' reports made.
+* **frame -> changes**: for every camera ``changes`` message, the put time of the newest
+  frame its map held (the message's stamp) to the message leaving the robot's clusterer and
+  to the start of the planner's handler (p50 / p99); per frame, to the first message at the
+  planner whose map held it; and the updates the camera robots' reports made.
 
-``--repeats`` runs each fleet size several times; ``--markdown`` prints a table per run and
-per fleet size the medians (the machine is shared and noisy: the load average is printed).
+``--repeats`` runs each fleet size several times; ``--markdown`` prints a table per run, per
+fleet size the medians (the machine is shared and noisy: the load average is printed) and
+what the camera robots' reports did; ``--json`` one JSON line per run.
 """
 
 from __future__ import annotations
@@ -167,6 +171,8 @@ def robot_services(spec: dict[str, Any], name: str, fleet: str, session: Any,
     for s in reversed(prof.services):
         st = prof.service_settings(s)
         st.update(fleet=fleet, robot=name, zenoh_config=None, zenoh_mode="client")
+        if s.name == "mapper":  # the map starts empty each run and stays in memory
+            st["snapshot_file"] = None
         if s.name == "comparator":
             st["model_file"] = spec["model"]
         if s.name in ("comparator", "clusterer"):
@@ -339,11 +345,13 @@ def _camera_main(conn: Connection, ep: str, fleet: str, spec: dict[str, Any],
     """One camera robot (``bench/worldmodel.py``'s child protocol): its four services on one
     client session of the router and a driver thread putting its feed on that session;
     ``kernel_threads``: numba's threads in this process (0: numba's default, one per core);
-    ``omp_wait``: how idle OpenMP threads wait (numba's threading layer here is libgomp)."""
+    ``omp_wait``: how idle OpenMP threads wait (numba's threading layer here is libgomp),
+    ``unset``: as the environment says (libgomp: spin a while, then sleep)."""
     # both read when numba (and with it libgomp) is first loaded, below
     if kernel_threads > 0:
         os.environ["NUMBA_NUM_THREADS"] = str(kernel_threads)
-    os.environ["OMP_WAIT_POLICY"] = omp_wait.upper()
+    if omp_wait != "unset":
+        os.environ["OMP_WAIT_POLICY"] = omp_wait.upper()
     from octodiff.common.change_messages import ChangeReports
     from octodiff.common.codec import decode
     from octodiff.common.keys import RobotKeys
@@ -392,12 +400,15 @@ def _camera_main(conn: Connection, ep: str, fleet: str, spec: dict[str, Any],
             for t in reversed(threads):
                 t.stop()
             cbt.join()
+    settings = {s.name: {k: getattr(s.settings, k) for k in ("delta_period", "period")
+                         if hasattr(s.settings, k)} for s in svcs}
     svc = {n: {"received": st.received, "published": st.published, "dropped": st.dropped,
                "errors": st.decode_errors + st.handler_errors,
                "keys": {k.key.rsplit(f"/{name}/", 1)[-1]: {
                    "received": k.received, "handled": k.handled, "published": k.published,
                    "dropped": k.dropped} for k in st.keys},
-               "metrics": dict(st.metrics)} for n, st in status.items()}
+               "metrics": dict(st.metrics), "settings": settings[n]}
+           for n, st in status.items()}
     conn.send(("result", {
         "name": name, "rack": spec["rack"], "box": spec["box"], "fps": fps,
         "camera": "VGA" if spec["vga"] else "QVGA", "sent": sent,
@@ -477,6 +488,12 @@ def _cam_figures(cam: dict[str, Any], handled: list[tuple[str, float, float, flo
     }
 
 
+def zenoh_lost(r: dict[str, Any]) -> int:
+    """``changes`` messages (reports and cameras') put but never received by the planner."""
+    return int(r["reports"] + sum(c["changes_published"] for c in r["cameras"])
+               - r["planner_received"])
+
+
 def figures(sc: Any, raw: dict[str, Any], main_cores: float) -> dict[str, Any]:
     planner = raw["planner"]
     names = set(sc.names())
@@ -495,6 +512,7 @@ def figures(sc: Any, raw: dict[str, Any], main_cores: float) -> dict[str, Any]:
         "planner_msg_per_s": len(handled) / sc.seconds,
         "main_process_cores": main_cores, "cameras": cams,
     })
+    r["lost_in_zenoh"] = zenoh_lost(r)
     return r
 
 
@@ -505,8 +523,11 @@ def _f(x: float) -> str:
 
 
 def _num(x: float) -> str:
-    """A table cell: integers as such, small numbers with 2 decimals, others as :func:`_f`."""
-    if math.isfinite(x) and x == int(x):
+    """A table cell: integers as such, small numbers with 2 decimals, others as :func:`_f`
+    (none: -)."""
+    if not math.isfinite(x):
+        return "-"
+    if x == int(x):
         return f"{int(x):,}"
     return f"{x:.2f}" if abs(x) < 10 else _f(x)
 
@@ -541,9 +562,9 @@ def _cam_cell(r: dict[str, Any], f: Any) -> str:
 COLUMNS: list[tuple[str, Any]] = [
     ("robots", lambda r: str(r["robots"])),
     ("load", lambda r: f"{r['load'][0]:.1f}"),
-    ("reports sent / handled / dropped / errors",
-     lambda r: f"{r['reports']:,} / {r['reports_handled']:,} / {r['planner_dropped']} / "
-               f"{r['planner_errors']}"),
+    ("reports sent / handled; all msgs queue-dropped / decode errors / lost in Zenoh",
+     lambda r: f"{r['reports']:,} / {r['reports_handled']:,}; {r['planner_dropped']} / "
+               f"{r['planner_errors']} / {zenoh_lost(r)}"),
     ("updates (designed) + by cameras",
      lambda r: f"{r['updates_from_reports']} ({r['updates_expected']}) + "
                f"{r['updates_from_cameras']}"),
@@ -577,9 +598,9 @@ def _cams(r: dict[str, Any], f: Any, pick: Any = max) -> float:
 #: the columns of :func:`medians`: a header and the figures a cell shows (" / " between)
 MEDIAN_COLUMNS: list[tuple[str, list[Any]]] = [
     ("load", [lambda r: r["load"][0]]),
-    ("reports sent / not handled / queue-dropped",
+    ("reports sent / not handled / queue-dropped (all msgs) / lost in Zenoh",
      [lambda r: r["reports"], lambda r: r["reports"] - r["reports_handled"],
-      lambda r: r["planner_dropped"]]),
+      lambda r: r["planner_dropped"], zenoh_lost]),
     ("report -> replica p50 / p90 / p99 / max ms",
      [lambda r, k=k: r["latency"][k] for k in ("median", "p90", "p99", "max")]),
     ("planner msgs / s", [lambda r: r["planner_msg_per_s"]]),
@@ -648,10 +669,11 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--camera-threads", type=int, default=0,
                     help="numba threads per camera robot process (0: numba's default, one "
                     "per core)")
-    ap.add_argument("--omp-wait", choices=("passive", "active"), default="passive",
+    ap.add_argument("--omp-wait", choices=("passive", "unset", "active"), default="passive",
                     help="OMP_WAIT_POLICY of the camera robots: idle kernel threads sleep "
-                    "(default) or spin (libgomp's default; two pipelines sharing the cores "
-                    "then burn them spinning)")
+                    "(default), do what the environment says (libgomp without it: spin a "
+                    "while, then sleep) or spin; two pipelines sharing the cores burn them "
+                    "spinning")
     ap.add_argument("--sweep", type=float, default=None,
                     help="seconds of camera sweep recorded and looped (default 6, --quick 3)")
     ap.add_argument("--rate", type=float, default=2.0, help="reports per second per robot")

@@ -13,6 +13,8 @@ import math
 
 import numba as nb
 import numpy as np
+from numba import types
+from numba.extending import intrinsic
 
 from octodiff.common.octree_keys import KEY_OFFSET
 
@@ -21,6 +23,18 @@ nb.config.THREADING_LAYER_PRIORITY = ["omp", "tbb", "workqueue"]
 
 MAX_STEPS = 3 * 65536  # a ray can never cross more cells than this in a 2^16 key space
 _BIG = 1.7976931348623157e308  # DBL_MAX, the "never" of the DDA
+
+
+@intrinsic
+def _fetch_add(typingctx, counter, delta):  # type: ignore[no-untyped-def]
+    """counter[0] += delta atomically; returns the old value (a work queue for prange)."""
+    sig = types.int64(counter, delta)
+
+    def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
+        ary = context.make_array(signature.args[0])(context, builder, args[0])
+        return builder.atomic_rmw("add", ary.data, args[1], "monotonic")
+
+    return sig, codegen
 
 
 @nb.njit(cache=True, inline="always")
@@ -230,7 +244,7 @@ def _mark_hits(points, hit, res_factor, scratch, k0, dims):  # type: ignore[no-u
 # hoisted out: its cell, its scratch index and its distances to the borders of its cell.
 
 CHUNK = 256
-TASKS = 64
+WORKERS = 256  # prange iterations; more than any machine's threads
 # Per-ray state in the chunk arrays, row r of a chunk at r * CHUNK: `fstate` (float64) and
 # `istate` (int64).
 F_T, F_D, F_LEN = 0, 3, 6  # tMax x/y/z, tDelta x/y/z, ray length
@@ -358,22 +372,24 @@ def mark_scan(points, origin, max_range, resolution, scratch, k0, dims):  # type
     for a in range(3):
         traced = traced and 0 <= k_origin[a] < lim
     n_chunks = (n + CHUNK - 1) // CHUNK
-    any_ray = np.zeros(TASKS, dtype=np.bool_)
-    # each task takes every TASKS-th chunk and the threads split the tasks evenly, so every
-    # thread gets chunks from all over the scan: neighbouring chunks cost alike (image
-    # rows), so the threads finish together
-    for t in nb.prange(TASKS):
+    any_ray = np.zeros(WORKERS, dtype=np.bool_)
+    # the workers take chunks from a shared counter until none is left, so a thread that
+    # gets less of the CPU (or cheaper rays) just takes fewer; whichever workers the threads
+    # run first drain it
+    next_chunk = np.zeros(1, dtype=np.int64)
+    for t in nb.prange(WORKERS):
+        c = _fetch_add(next_chunk, 1)
+        if c >= n_chunks:
+            continue  # the queue is already empty: no buffers needed
         fstate = np.empty(F_ROWS * CHUNK, dtype=np.float64)
         istate = np.empty(I_ROWS * CHUNK, dtype=np.int64)
         xyz = np.empty(3 * CHUNK, dtype=np.float32)
-        for c in range(t, n_chunks, TASKS):
+        while c < n_chunks:
             lo = c * CHUNK
             hi = min(n, lo + CHUNK)
             _setup_rays(points[lo:hi], origin, max_range, resolution, k_origin, border, k0,
                         dims, xyz, fstate, istate, hit_idx[lo:hi])
-            if not traced:
-                continue
-            for j in range(hi - lo):
+            for j in range(hi - lo if traced else 0):
                 if istate[I_OK * CHUNK + j] == 0:
                     continue
                 if not any_ray[t]:
@@ -388,6 +404,7 @@ def mark_scan(points, origin, max_range, resolution, scratch, k0, dims):  # type
                           istate[(I_STEP + 1) * CHUNK + j],
                           fstate[(F_T + 2) * CHUNK + j], fstate[(F_D + 2) * CHUNK + j],
                           istate[(I_STEP + 2) * CHUNK + j])
+            c = _fetch_add(next_chunk, 1)
     for i in nb.prange(n):
         if hit_idx[i] >= 0:
             scratch[hit_idx[i]] = 2

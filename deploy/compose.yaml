@@ -44,6 +44,7 @@ x-octodiff: &octodiff
     OCTODIFF_FLEET: site1
     OCTODIFF_CONNECT: tcp/router:7447  # replaces the endpoints in the profiles' Zenoh configs
     NUMBA_CACHE_DIR: /var/cache/octodiff/numba
+    OMP_WAIT_POLICY: PASSIVE  # idle OpenMP threads sleep (bench/fleet.py: 30 fps vs ~20)
     PYTHONUNBUFFERED: "1"
 
 services:

@@ -26,7 +26,7 @@ def test_bench_fleet_quick_run_delivers_reports_and_frames() -> None:
     r = json.loads(out.stdout.strip().splitlines()[-1])
     # reports: all delivered, the designed updates made, each timed at the other replicas
     assert r["reports"] == r["reports_handled"] > 0
-    assert r["planner_dropped"] == 0 and r["planner_errors"] == 0
+    assert r["planner_dropped"] == 0 and r["planner_errors"] == 0 and r["lost_in_zenoh"] == 0
     assert r["updates_from_reports"] == r["updates_expected"] >= 1
     assert r["never"] == 0 and r["latency"]["n"] > 0
     assert 0 < r["latency"]["median"] <= r["latency"]["max"] < math.inf

@@ -42,7 +42,7 @@ OPT = "/opt/octodiff/"  # the checkout
 # the CLI's usage error (typer vendors its own click; BadParameter derives from it)
 UsageError: type[Exception] = typer.BadParameter.__bases__[0]
 #: environment variables read outside the settings models
-OTHER_ENV = {"OCTODIFF_LOG_LEVEL", "NUMBA_CACHE_DIR", "PYTHONUNBUFFERED"}
+OTHER_ENV = {"OCTODIFF_LOG_LEVEL", "NUMBA_CACHE_DIR", "PYTHONUNBUFFERED", "OMP_WAIT_POLICY"}
 
 
 def parse_unit(path: Path) -> dict[str, list[tuple[str, str]]]:

@@ -418,11 +418,11 @@ def test_exact_scan_kernel_matches_the_per_ray_dda() -> None:
     """`mark_scan` (rays set up in vectorised chunks, spread over tasks, check-free steps)
     marks the same scratch cells as tracing each ray on its own and then marking the hits,
     on rays of every kind: all directions, axis-aligned, clipped, zero length, end cell =
-    origin cell, more rays than one round of chunks over all tasks."""
+    origin cell, a last chunk that is not full."""
     from octodiff.common import raycast as rc
 
     rng = np.random.default_rng(5)
-    res, n = 0.05, rc.CHUNK * rc.TASKS + 1500
+    res, n = 0.05, rc.CHUNK * 80 + 1500
     pts = rng.normal(0, 1.5, (n, 3))
     axis = rng.integers(0, 3, n // 8)
     pts[: n // 8] = 0.0

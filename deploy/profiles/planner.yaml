@@ -14,7 +14,8 @@ services:
   # the systemd unit's StateDirectory is /var/lib/octodiff). `worldmodel_file` is the
   # initial scene graph of a new store (`octodiff worldmodel sample|from-scene|export`).
   - name: worldmodel
-    settings: {store: /var/lib/octodiff/worldmodel.sqlite}
+    # queue_size: a planner stall (an fsync of ~0.2 s) must not overflow the robots' changes
+    settings: {store: /var/lib/octodiff/worldmodel.sqlite, queue_size: 512}
   # The Rerun bridge subscribes one robot's scan/depth (~18 MB/s at 30 fps VGA) and
   # map/delta, which then cross the router from that robot: enable it while debugging.
   # - name: viz

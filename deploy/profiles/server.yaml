@@ -16,7 +16,8 @@ services:
   # the systemd unit's StateDirectory is /var/lib/octodiff). `worldmodel_file` is the
   # initial scene graph of a new store (`octodiff worldmodel sample|from-scene|export`).
   - name: worldmodel
-    settings: {store: /var/lib/octodiff/worldmodel.sqlite}
+    # queue_size: a planner stall (an fsync of ~0.2 s) must not overflow the robots' changes
+    settings: {store: /var/lib/octodiff/worldmodel.sqlite, queue_size: 512}
   # Rerun bridge: one robot's pipeline (set its `robot`) plus the World Model, served on
   # Rerun's gRPC port (view with `rerun --connect rerun+http://SERVER:9876/proxy`).
   - name: viz
