@@ -28,6 +28,9 @@ _BIG = 1.7976931348623157e308  # DBL_MAX, the "never" of the DDA
 @intrinsic
 def _fetch_add(typingctx, counter, delta):  # type: ignore[no-untyped-def]
     """counter[0] += delta atomically; returns the old value (a work queue for prange)."""
+    if not (isinstance(counter, types.Array) and counter.dtype == types.int64
+            and delta == types.int64):
+        return None
     sig = types.int64(counter, delta)
 
     def codegen(context, builder, signature, args):  # type: ignore[no-untyped-def]
