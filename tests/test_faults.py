@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 import yaml
 import zenoh
-from netutil import free_port
+from netutil import free_port, stop
 
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_messages import ChangeReports, InconsistentCellsMessage
@@ -148,13 +148,7 @@ def test_router_restart_reports_wait_in_the_outbox_and_arrive(tmp_path: Path) ->
             assert revision(hub, fleet) == 2
     finally:
         rs.close()
-        if planner.poll() is None:
-            planner.send_signal(signal.SIGTERM)
-            try:
-                planner.wait(10)
-            except subprocess.TimeoutExpired:
-                planner.kill()
-                planner.wait(5)
+        stop(planner)
         hub.close()
     err = planner.stderr.read().decode(errors="replace") if planner.stderr else ""
     assert planner.returncode == 0 and "Traceback" not in err, err
@@ -394,13 +388,7 @@ def test_pipeline_under_up_survives_each_service_killed_in_turn(tmp_path: Path) 
         for sub in subs:
             sub.undeclare()
         cb.join()
-        if up.poll() is None:
-            up.send_signal(signal.SIGTERM)
-            try:
-                up.wait(20)
-            except subprocess.TimeoutExpired:
-                up.kill()
-                up.wait(5)
+        stop(up, 20)
         for pid in pids_seen:  # nothing of ours outlives the test (and nothing else is hit)
             try:
                 if b"octodiff.services.runner" in Path(f"/proc/{pid}/cmdline").read_bytes():
@@ -514,13 +502,7 @@ def test_planner_store_write_failure_drops_the_update_and_recovers(tmp_path: Pat
     finally:
         sub.undeclare()
         cb.join()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(5)
+        stop(proc)
         hub.close()
     errs.append(proc.stderr.read() if proc.stderr else b"")
     text = b"".join(errs).decode(errors="replace")

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
-from netutil import free_port
+from netutil import free_port, stop
 
 from octodiff.common.change_messages import ChangeReports
 from octodiff.common.change_report import ChangeKind, ChangeReport
@@ -245,11 +245,11 @@ def test_planner_killed_mid_stream_loses_no_acknowledged_update(tmp_path: Path,
         try:
             wait_for(lambda: isinstance(get_state(cs, fleet), WorldModelState), 20, "planner")
             robots = [Robot(cs, fleet, f"r{i}") for i in range(3)]
-            stop = threading.Event()
+            halt = threading.Event()
 
             def stream() -> None:  # each robot reports its own boxes going missing
                 k = 0
-                while not stop.is_set() and k < 40:
+                while not halt.is_set() and k < 40:
                     for i, r in enumerate(robots):
                         oid = BOXES[(3 * k + i) % len(BOXES)]
                         r.cycle([missing_report(oid)], dt=0.2)
@@ -262,7 +262,7 @@ def test_planner_killed_mid_stream_loses_no_acknowledged_update(tmp_path: Path,
             wait_for(lambda: len(acked) >= 5, 20, "five acknowledged updates")
             proc.send_signal(signal.SIGKILL)  # mid-stream
             proc.wait(5)
-            stop.set()
+            halt.set()
             t.join(10)
             with lock:
                 acknowledged = dict(acked)
@@ -294,13 +294,7 @@ def test_planner_killed_mid_stream_loses_no_acknowledged_update(tmp_path: Path,
         finally:
             sub.undeclare()
             cb.join()
-            if proc.poll() is None:
-                proc.send_signal(signal.SIGTERM)
-                try:
-                    proc.wait(10)
-                except subprocess.TimeoutExpired:
-                    proc.kill()
-                    proc.wait(5)
+            stop(proc)
     err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
     assert "Traceback" not in err, err
 
