@@ -3,7 +3,7 @@ update takes from one robot's report to every other robot's replica, with N simu
 
     .venv/bin/python bench/worldmodel.py [--robots 10,100] [--seconds 20] [--rate 2]
         [--change-period 20] [--procs 2] [--replicas K] [--repeats 1] [--quick]
-        [--profile FILE] [--markdown | --json]
+        [--no-gc-freeze] [--profile FILE] [--markdown | --json]
 
 The setup is what a site deployment runs (``deploy/profiles/server.yaml``, ``robot.yaml``),
 on loopback: a **site router** (a router-mode Zenoh session of this process on a free
@@ -17,14 +17,20 @@ robots do on their own CPUs and the simulation does on this machine's cores, one
 after another per process). ``--replicas K`` keeps a replica on K robots only; the others
 still get every delta from the router but into a Rust channel, counted at the end: the
 planner's load and the router's fan-out stay, the simulation's serial replica work goes.
+One process also means one heap for all its robots: Python's full garbage collections scan
+every robot's replica at once (160-320 ms pauses of all of them, measured), where a robot's
+own process scans one. So, once set up, the robots' processes ``gc.freeze()`` what the setup
+made (the loaded models, the prepared messages: never garbage); what the run makes is still
+collected as usual. ``--no-gc-freeze`` leaves it out.
 
 Every robot publishes ``ChangeReports`` at ``--rate`` Hz on ``octodiff/<fleet>/<robot>/changes``
 (phases spread evenly, stamps increasing). Most cycles are nothing new: none, one or a few
 small clusters on rack uprights, which association explains as the rack's own surface. Every
 ``--change-period`` s a robot sees a real change for a few cycles (a box of the sample taken
-away, or, on the box's next turn, put back), so the planner confirms it (default
-``min_observations`` 3 over ``min_seconds`` 1) and writes one update; the fleet makes
-N / change-period updates per second.
+away, or, on the box's next turn, put back), so the planner confirms it (``PLANNER_PARAMS``:
+``min_observations`` 3 over ``min_seconds`` 1, shorter than the service's 4 s default so a
+short run holds many updates: this bench measures propagation, not confirmation) and writes
+one update; the fleet makes N / change-period updates per second.
 
 Measured (one clock, ``CLOCK_MONOTONIC``, shared by every process of the machine):
 
@@ -38,7 +44,10 @@ Measured (one clock, ``CLOCK_MONOTONIC``, shared by every process of the machine
 * **planner**: wall and CPU time per ``changes`` message, the CPU of its service thread and
   of its process (cores), messages dropped from its queue;
 * **delivery**: (update, replica) pairs applied from the delta, repaired by a ``since``
-  query, or never; replicas at the final revision.
+  query, or never; replicas at the final revision;
+* **replica CPU**: the thread CPU time of each delta callback's Python part (decode +
+  apply), and the garbage collector's runs and pauses in the robots' and the planner's
+  processes.
 
 ``--markdown`` prints the tables for docs/performance.md, ``--json`` one JSON line per run;
 ``--profile FILE`` cProfiles the planner's handler (``python -m pstats FILE``).
@@ -48,6 +57,7 @@ from __future__ import annotations
 
 import argparse
 import cProfile
+import gc
 import json
 import math
 import multiprocessing as mp
@@ -113,11 +123,15 @@ class Episode:
     confirms: bool  # the window is long enough for the planner to confirm it
 
 
+#: the planner's confirmation in this bench (see the module docstring)
+PLANNER_PARAMS: dict[str, float] = {"min_observations": 3, "min_seconds": 1.0}
+
+
 def confirm_cycles(rate: float) -> int:
-    """Cycles a change needs before the planner's default confirmation takes it."""
+    """Cycles a change needs before the bench planner's confirmation takes it."""
     from octodiff.services.worldmodel import WorldModelParams
 
-    p = WorldModelParams()
+    p = WorldModelParams.model_validate(PLANNER_PARAMS)
     return max(p.min_observations, math.ceil(p.min_seconds * rate - 1e-9) + 1)
 
 
@@ -218,6 +232,43 @@ class Reports:
                                 cycle=k)
 
 
+# ---- garbage-collector pauses -----------------------------------------------------------------
+
+class GcPauses:
+    """The cyclic garbage collector's runs in this process (``gc.callbacks``): count per
+    generation, total and longest pause, from :meth:`start` on. A full (generation 2) run
+    scans every tracked object of the process and holds the GIL meanwhile: with 50
+    simulated robots' replicas in one process it scans 50 robots' heaps."""
+
+    def __init__(self) -> None:
+        self.runs = [0, 0, 0]
+        self.total = self.longest = self.longest_cpu = 0.0
+        self._t = self._c = 0.0
+        self._on = False
+        gc.callbacks.append(self._cb)
+
+    def start(self) -> None:
+        self.runs, self._on = [0, 0, 0], True
+        self.total = self.longest = self.longest_cpu = 0.0
+
+    def _cb(self, phase: str, info: dict[str, Any]) -> None:
+        # a collection runs in the thread that triggered it, start to stop
+        if phase == "start":
+            self._t, self._c = time.monotonic(), time.thread_time()
+        elif self._on and self._t:
+            dt = time.monotonic() - self._t
+            self.runs[info["generation"]] += 1
+            self.total += dt
+            self.longest = max(self.longest, dt)
+            self.longest_cpu = max(self.longest_cpu, time.thread_time() - self._c)
+
+    def result(self) -> dict[str, Any]:
+        self._on = False
+        return {"runs": self.runs, "total_s": self.total, "max_s": self.longest,
+                "max_cpu_s": self.longest_cpu, "tracked": len(gc.get_objects()),
+                "frozen": gc.get_freeze_count()}
+
+
 # ---- the planner process ------------------------------------------------------------------
 
 def _client(ep: str) -> Any:
@@ -271,13 +322,15 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str,
             for r in range(rev0 + 1, self.wm.revision + 1):
                 self.made.append((r, msg.source, msg.stamp, t0, t1))
 
+    gcp = GcPauses()
     wm_file = Path(workdir) / "worldmodel.json"
     sample_world_model().save(wm_file)
     store = Path(workdir) / "worldmodel.sqlite"
     with _client(ep) as session:
         svc = TimedWorldModelService(WorldModelSettings(
             fleet=fleet, zenoh_mode="client", connect=[ep], multicast_scouting=False,
-            worldmodel_file=str(wm_file), store=str(store)), session=session)
+            worldmodel_file=str(wm_file), store=str(store), params=dict(PLANNER_PARAMS)),
+            session=session)
         th = ServiceThread(svc).start()
         assert th.thread.ident is not None
         clock = time.pthread_getcpuclockid(th.thread.ident)
@@ -289,6 +342,7 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str,
                 if cmd == "mark":
                     marks["start"] = (time.monotonic(), time.clock_gettime(clock),
                                       time.process_time())
+                    gcp.start()
                     conn.send(("marked", None))
                 elif cmd == "status":
                     st = svc.status()
@@ -317,7 +371,7 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str,
         "events": {u.revision: u.event.describe() if u.event is not None else "edit"
                    for u in svc.wm.recent()},
         "thread_cores": (end[1] - c0) / wall, "process_cores": (end[2] - p0) / wall,
-        "window_s": wall, "metrics": metrics,
+        "window_s": wall, "metrics": metrics, "gc": gcp.result(),
         "store_bytes": sum(p.stat().st_size for p in Path(workdir).glob("worldmodel.sqlite*")),
     }))
 
@@ -325,11 +379,14 @@ def _planner_main(conn: Connection, ep: str, fleet: str, workdir: str,
 # ---- the robot processes --------------------------------------------------------------------
 
 def _robots_main(conn: Connection, ep: str, fleet: str, sc_fields: dict[str, Any],
-                 robots: list[int], with_replica: list[int]) -> None:
+                 robots: list[int], with_replica: list[int], gc_freeze: bool = True) -> None:
     """Robots ``robots`` of the scenario: a client session and a publisher each, and a timed
     replica (those in ``with_replica``) or else a delta subscriber that only counts (a Rust
     channel: no Python work per delta); one thread publishes every robot's cycles on
-    schedule."""
+    schedule. ``gc_freeze``: once set up, move every object made so far (the replicas'
+    loaded models, the prepared messages) out of the garbage collector's scans
+    (``gc.freeze``): each real robot's collector scans its own heap only, here one process
+    carries many robots' heaps."""
     import zenoh
 
     from octodiff.common.codec import ZENOH_ENCODING, encode
@@ -346,12 +403,14 @@ def _robots_main(conn: Connection, ep: str, fleet: str, sc_fields: dict[str, Any
             self.applied: dict[int, float] = {}
             self.repaired: set[int] = set()  # applied from a since-query, not a delta
             self.delta_bytes: list[int] = []
+            self.cpu: list[float] = []  # thread CPU of each delta callback's Python part
             self._seen: int | None = None  # None until started
             self._note_lock = threading.Lock()
 
         def _on_delta(self, sample: zenoh.Sample) -> None:
-            t = time.monotonic()
+            t, c = time.monotonic(), time.thread_time()
             super()._on_delta(sample)
+            self.cpu.append(time.thread_time() - c)
             self.delta_bytes.append(len(sample.payload))
             self._note(t, repaired=False)
 
@@ -377,6 +436,7 @@ def _robots_main(conn: Connection, ep: str, fleet: str, sc_fields: dict[str, Any
                         self.repaired.add(r)
                 self._seen = max(self._seen, rev)
 
+    gcp = GcPauses()
     sc = Scenario(**sc_fields)
     gen = Reports(sc)
     names = sc.names()
@@ -406,9 +466,13 @@ def _robots_main(conn: Connection, ep: str, fleet: str, sc_fields: dict[str, Any
             cbt.declare(rep.start)
             rep.started()
             replicas[i] = rep
+        if gc_freeze:
+            gc.collect()
+            gc.freeze()
         conn.send(("ready", None))
         _, t0 = conn.recv()
         cpu0 = time.process_time()
+        gcp.start()
         log: list[tuple[int, float, float, int, float]] = []  # robot, stamp, put at, bytes, late
         for off, i, k, data in plan:
             due = t0 + off
@@ -432,10 +496,12 @@ def _robots_main(conn: Connection, ep: str, fleet: str, sc_fields: dict[str, Any
                 n, nbytes = n + 1, nbytes + len(sample.payload)
             heard[i] = (n, nbytes)
         result = {"log": log, "listeners": heard, "cores": (cpu1 - cpu0) / (t1 - t0),
+                  "gc": gcp.result(),
                   "replicas": {i: {
             "applied": r.applied, "arrived": r.arrived, "repaired": sorted(r.repaired),
-            "delta_bytes": r.delta_bytes, "revision": r.revision, "resyncs": r.resyncs,
-            "full_syncs": r.full_syncs, "errors": r.errors} for i, r in replicas.items()}}
+            "delta_bytes": r.delta_bytes, "cpu": r.cpu, "revision": r.revision,
+            "resyncs": r.resyncs, "full_syncs": r.full_syncs, "errors": r.errors}
+            for i, r in replicas.items()}}
     finally:
         for rep in replicas.values():
             rep.close()
@@ -484,11 +550,11 @@ def free_port() -> int:
 
 
 def run_once(sc: Scenario, procs: int, replicas: int | None = None,
-             profile: str | None = None) -> dict[str, Any]:
+             profile: str | None = None, gc_freeze: bool = True) -> dict[str, Any]:
     """One run of scenario ``sc`` with the robots in ``procs`` processes; ``replicas``: how
     many robots (spread over the fleet) keep a replica, the others only count the deltas
-    (``None``: all)."""
-    raw = run_processes(sc, procs, replicas, profile)
+    (``None``: all); ``gc_freeze``: see :func:`_robots_main`."""
+    raw = run_processes(sc, procs, replicas, profile, gc_freeze=gc_freeze)
     return _figures(sc, raw["procs"], raw["state_bytes"], raw["status"], raw["planner"],
                     raw["robots"], raw["load"])
 
@@ -499,8 +565,8 @@ Child = tuple[Any, tuple[Any, ...], str]
 
 
 def run_processes(sc: Scenario, procs: int, replicas: int | None = None,
-                  profile: str | None = None, others: list[Child] | None = None
-                  ) -> dict[str, Any]:
+                  profile: str | None = None, others: list[Child] | None = None,
+                  gc_freeze: bool = True) -> dict[str, Any]:
     """Run scenario ``sc``: the router here, the planner and the robots (in ``procs``
     processes) as children; the raw results of every process. ``others``: more children
     that follow the robots' protocol (send ``prepared``; on ``connect`` join the router and
@@ -535,7 +601,7 @@ def run_processes(sc: Scenario, procs: int, replicas: int | None = None,
             for n, g in enumerate(groups):
                 a, b = ctx.Pipe()
                 p = ctx.Process(target=_robots_main, args=(b, ep, fleet, asdict(sc), g,
-                                                           with_replica),
+                                                           with_replica, gc_freeze),
                                 name=f"robots-{n}", daemon=True)
                 p.start()
                 children.append(p)
@@ -658,6 +724,7 @@ def _figures(sc: Scenario, procs: int, state_bytes: int, status: dict[str, Any],
         "store_append": _dist(planner["append_wall"]),
         "to_planner": _dist(to_planner), "handling": _dist(handling),
         "fanout": _dist(fanout), "apply": _dist(apply),
+        "apply_cpu": _dist([c for rr in replicas.values() for c in rr.get("cpu", [])]),
         "pairs": pairs, "repaired": repaired, "never": never,
         "replicas": len(replicas), "gaps": sum(rr["resyncs"] for rr in replicas.values()),
         "listeners": len(heard), "listener_deltas": sum(n for n, _ in heard.values()),
@@ -673,7 +740,20 @@ def _figures(sc: Scenario, procs: int, state_bytes: int, status: dict[str, Any],
         "planner_busy": sum(planner["handler_wall"]) / planner["window_s"],
         "robots_cores": sum(r["cores"] for r in robots),
         "store_bytes": planner["store_bytes"],
+        "robots_gc": _gc_sum([r["gc"] for r in robots if "gc" in r]),
+        "planner_gc": _gc_sum([planner["gc"]] if "gc" in planner else []),
     }
+
+
+def _gc_sum(parts: list[dict[str, Any]]) -> dict[str, Any]:
+    """Garbage-collector runs of some processes: full runs, total and longest pause (ms)."""
+    return {"full_runs": sum(p["runs"][2] for p in parts),
+            "runs": sum(sum(p["runs"]) for p in parts),
+            "total_ms": 1e3 * sum(p["total_s"] for p in parts),
+            "max_ms": 1e3 * max((p["max_s"] for p in parts), default=0.0),
+            "max_cpu_ms": 1e3 * max((p.get("max_cpu_s", 0.0) for p in parts), default=0.0),
+            "tracked": sum(p["tracked"] for p in parts),
+            "frozen": sum(p["frozen"] for p in parts)}
 
 
 def _sample_boxes() -> list[str]:
@@ -685,8 +765,9 @@ def _sample_boxes() -> list[str]:
 
 # ---- output ----------------------------------------------------------------------------------
 
-def _ms(d: dict[str, float], keys: tuple[str, ...] = ("median", "p90", "p99", "max")) -> str:
-    return " / ".join(f"{d[k]:.1f}" for k in keys)
+def _ms(d: dict[str, float], keys: tuple[str, ...] = ("median", "p90", "p99", "max"),
+        digits: int = 1) -> str:
+    return " / ".join(f"{d[k]:.{digits}f}" for k in keys)
 
 
 def table(r: dict[str, Any]) -> str:
@@ -719,7 +800,9 @@ def table(r: dict[str, Any]) -> str:
         f"{_ms(r['store_append'], ('median', 'p99', 'max'))} |",
         f"| ... handler end -> replica callback: median / p99 ms | "
         f"{_ms(r['fanout'], ('median', 'p99'))} |",
-        f"| ... replica decode + apply: median / p99 ms | {_ms(r['apply'], ('median', 'p99'))} |",
+        f"| ... replica decode + apply: median / p99 ms (its thread's CPU: median / p99 ms) "
+        f"| {_ms(r['apply'], ('median', 'p99'), 2)} "
+        f"({_ms(r['apply_cpu'], ('median', 'p99'), 2)}) |",
         f"| applied from the delta / from a since-query (poll or gap) / never (pairs) | "
         f"{r['pairs'] - r['repaired'] - r['never']:,} / {r['repaired']} / {r['never']} "
         f"({r['pairs']:,}) |",
@@ -738,7 +821,17 @@ def table(r: dict[str, Any]) -> str:
         f"{r['planner_dropped']} |",
         f"| robots' processes: CPU, cores / puts later than scheduled, p99 ms | "
         f"{r['robots_cores']:.2f} / {r['publish_late_p99_ms']:.1f} |",
+        f"| robots' processes: garbage collections (full) / pause total, longest ms (its "
+        f"CPU ms; objects frozen) | {_gc_cell(r['robots_gc'])} |",
+        f"| planner process: garbage collections (full) / pause total, longest ms (its CPU "
+        f"ms) | {_gc_cell(r['planner_gc'])} |",
     ])
+
+
+def _gc_cell(g: dict[str, Any]) -> str:
+    frozen = f"; {g['frozen']:,} frozen" if g.get("frozen") else ""
+    return (f"{g['runs']} ({g['full_runs']}) / {g['total_ms']:.0f}, {g['max_ms']:.1f} "
+            f"({g.get('max_cpu_ms', 0.0):.1f}{frozen})")
 
 
 SUMMARY_COLS: list[tuple[str, Any]] = [
@@ -755,6 +848,7 @@ SUMMARY_COLS: list[tuple[str, Any]] = [
     ("planner msg p99 ms", lambda r: r["planner_msg_wall"]["p99"]),
     ("planner cores", lambda r: r["planner_process_cores"]),
     ("robots' cores", lambda r: r["robots_cores"]),
+    ("robots' longest GC pause ms", lambda r: r["robots_gc"]["max_ms"]),
     ("dropped", lambda r: r["planner_dropped"]),
     ("never", lambda r: r["never"]),
 ]
@@ -812,6 +906,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="cProfile the planner's changes handler into FILE (the last run's; "
                     "read with python -m pstats FILE); slows the planner down")
     ap.add_argument("--quick", action="store_true", help="a short window (6 s)")
+    ap.add_argument("--no-gc-freeze", dest="gc_freeze", action="store_false",
+                    help="leave the robots' processes' setup objects in the garbage "
+                    "collector's scans (by default frozen: one process carries many robots' "
+                    "heaps, a real robot's collector scans only its own)")
     out = ap.add_mutually_exclusive_group()
     out.add_argument("--markdown", action="store_true", help="Markdown tables for the docs")
     out.add_argument("--json", action="store_true", help="one JSON line per run")
@@ -835,7 +933,7 @@ def main(argv: list[str] | None = None) -> int:
         except ValueError as e:
             ap.error(str(e))
         for _ in range(a.repeats):
-            r = run_once(sc, a.procs, a.replicas, a.profile)
+            r = run_once(sc, a.procs, a.replicas, a.profile, a.gc_freeze)
             runs.append(r)
             if a.json:
                 print(json.dumps(r), flush=True)

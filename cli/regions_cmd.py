@@ -18,17 +18,19 @@ structure nodes occupied, aisles free: :mod:`octodiff.common.worldmodel_regions`
 
 from __future__ import annotations
 
-import getpass
+import functools
+import inspect
 import json
-import socket
 import sys
-import time
-import uuid
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
+
+# the Zenoh options and errors exactly as `octodiff param` has them
+from octodiff.cli.service_cmd import _fail, _Mode, _Multicast, _ZConfig
 
 if TYPE_CHECKING:
     from octodiff.common.regions import RegionModel
@@ -37,24 +39,16 @@ app = typer.Typer(help="Edit regions files (mode 2) and a running comparator's r
                   no_args_is_help=True)
 
 _File = Annotated[Path, typer.Argument(help="regions file (.yaml, .yml or .json)")]
+# --fleet and --connect word their help unlike service_cmd's (kept: the CLI stays as it was)
 _Fleet = Annotated[str | None, typer.Option("--fleet", help="fleet (env OCTODIFF_FLEET)")]
+_Connect = Annotated[list[str] | None, typer.Option("--connect", help="Zenoh endpoint "
+                                                    "(repeatable), e.g. tcp/127.0.0.1:7447")]
 _Robot = Annotated[str | None, typer.Option("--robot", help="also update this robot's "
                                             "running comparator")]
 _Comparator = Annotated[str, typer.Option("--comparator", help="the comparator's instance "
                                           "name")]
-_ZConfig = Annotated[Path | None, typer.Option("--zenoh-config", help="Zenoh json5 config")]
-_Mode = Annotated[str | None, typer.Option("--mode", help="Zenoh mode: peer, client, router")]
-_Connect = Annotated[list[str] | None, typer.Option("--connect", help="Zenoh endpoint "
-                                                    "(repeatable), e.g. tcp/127.0.0.1:7447")]
-_Multicast = Annotated[bool | None, typer.Option("--multicast/--no-multicast",
-                                                 help="multicast scouting on/off")]
 _Timeout = Annotated[float, typer.Option("--timeout", help="seconds to wait for the "
                                          "comparator's confirmation")]
-
-
-def _fail(msg: str, code: int = 2) -> typer.Exit:
-    typer.echo("error: " + " ".join(str(msg).split()), err=True)
-    return typer.Exit(code)
 
 
 @dataclass(frozen=True)
@@ -91,12 +85,8 @@ def _load(path: Path, *, missing_ok: bool) -> RegionModel:
 
 def _push(model: RegionModel, live: Live) -> dict[str, Any]:
     """Put ``model`` as the comparator's ``regions`` parameter; its confirmation."""
-    import zenoh
-
-    from octodiff.cli.service_cmd import _open, _param_states
+    from octodiff.cli.service_cmd import _open, _put_params, _who
     from octodiff.common import keys as K
-    from octodiff.common.codec import ZENOH_ENCODING, encode
-    from octodiff.services.base import ParamUpdate
     from octodiff.services.session import close
 
     assert live.robot is not None
@@ -107,24 +97,13 @@ def _push(model: RegionModel, live: Live) -> dict[str, Any]:
             key = K.key(fleet, live.robot, "params", live.comparator)
         except K.KeyNameError as e:
             raise _fail(str(e)) from None
-        rid = uuid.uuid4().hex
-        try:
-            who = f"{getpass.getuser()}@{socket.gethostname()}"
-        except Exception:
-            who = socket.gethostname()
-        upd = ParamUpdate(values={"regions": model.model_dump(mode="json")}, request_id=rid,
-                          source=f"octodiff regions ({who})")
-        session.put(key, encode(upd), encoding=zenoh.Encoding(ZENOH_ENCODING))
-        deadline = time.monotonic() + live.timeout
-        done = []
-        while time.monotonic() < deadline:
-            states = _param_states(session, key, max(0.1, deadline - time.monotonic()))
-            done = [s for s in states if s.last_request_id == rid]
-            if done:
-                break
-            time.sleep(0.1)
+        # one confirmation is enough: a robot runs one comparator of that name
+        rid, states = _put_params(session, key, {"regions": model.model_dump(mode="json")},
+                                  f"octodiff regions ({_who()})", live.timeout,
+                                  lambda got, r: any(s.last_request_id == r for s in got))
     finally:
         close(session)
+    done = [s for s in states if s.last_request_id == rid]
     if not done:
         raise _fail(f"no confirmation from {live.comparator} of robot {live.robot} on {key} "
                     f"within {live.timeout} s (the file is updated)", 1)
@@ -161,6 +140,38 @@ def _live(robot: str | None, fleet: str | None, comparator: str, zenoh_config: P
                 timeout)
 
 
+#: The options of an edit that also goes to a running comparator, in ``--help`` order:
+#: parameter name, type with its option, default. They make ``_live``'s arguments.
+_LIVE_OPTIONS: tuple[tuple[str, Any, Any], ...] = (
+    ("robot", _Robot, None), ("fleet", _Fleet, None), ("comparator", _Comparator, "comparator"),
+    ("zenoh_config", _ZConfig, None), ("mode", _Mode, None), ("connect", _Connect, None),
+    ("multicast", _Multicast, None), ("timeout", _Timeout, 5.0))
+
+
+def _with_live_options(command: Callable[..., None]) -> Callable[..., None]:
+    """``command``, whose last parameter is ``*, live: Live``, as a Typer command that has the
+    ``_LIVE_OPTIONS`` in place of ``live`` and checks them (``_live``) before ``command``
+    runs. Typer builds a command's options from its signature, so the editing commands
+    share one declaration of these options instead of repeating eight parameters each."""
+    sig = inspect.signature(command, eval_str=True)  # Typer does not re-read a __signature__
+    *own, last = sig.parameters.values()
+    if last.name != "live":
+        raise TypeError(f"{command.__name__}: the last parameter must be `*, live: Live`")
+    extra = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, default=default,
+                               annotation=annotation)
+             for name, annotation, default in _LIVE_OPTIONS]
+
+    @functools.wraps(command)
+    def with_live(**kwargs: Any) -> None:
+        live = _live(**{name: kwargs.pop(name) for name, _, _ in _LIVE_OPTIONS})
+        command(**kwargs, live=live)
+
+    params = [*own, *extra]
+    with_live.__signature__ = sig.replace(parameters=params)  # type: ignore[attr-defined]
+    with_live.__annotations__ = {p.name: p.annotation for p in params} | {"return": None}
+    return with_live
+
+
 @app.command("list")
 def list_regions(
     file: _File,
@@ -191,6 +202,7 @@ def list_regions(
 
 
 @app.command("add")
+@_with_live_options
 def add(
     file: _File,
     region_id: Annotated[str, typer.Option("--id", help="new region id")],
@@ -198,19 +210,12 @@ def add(
                                        "should be")],
     box: Annotated[str, typer.Option("--box", help="x0,y0,z0,x1,y1,z1 in metres")],
     yaw: Annotated[float, typer.Option("--yaw", help="rotation about +z, radians")] = 0.0,
-    robot: _Robot = None,
-    fleet: _Fleet = None,
-    comparator: _Comparator = "comparator",
-    zenoh_config: _ZConfig = None,
-    mode: _Mode = None,
-    connect: _Connect = None,
-    multicast: _Multicast = None,
-    timeout: _Timeout = 5.0,
+    *,
+    live: Live,
 ) -> None:
     """Add a region (the file is created if it does not exist)."""
     from octodiff.common.regions import find_region_id, region_from_box
 
-    live = _live(robot, fleet, comparator, zenoh_config, mode, connect, multicast, timeout)
     if state not in ("free", "occupied"):
         raise _fail(f"--state {state!r}: expected free or occupied")
     try:
@@ -225,22 +230,16 @@ def add(
 
 
 @app.command("remove")
+@_with_live_options
 def remove(
     file: _File,
     region_id: Annotated[str, typer.Option("--id", help="id of the region to remove")],
-    robot: _Robot = None,
-    fleet: _Fleet = None,
-    comparator: _Comparator = "comparator",
-    zenoh_config: _ZConfig = None,
-    mode: _Mode = None,
-    connect: _Connect = None,
-    multicast: _Multicast = None,
-    timeout: _Timeout = 5.0,
+    *,
+    live: Live,
 ) -> None:
     """Remove a region by id."""
     from octodiff.common.regions import find_region_id
 
-    live = _live(robot, fleet, comparator, zenoh_config, mode, connect, multicast, timeout)
     model = _load(file, missing_ok=False)
     rid = find_region_id(model, region_id)
     if rid is None:
@@ -251,6 +250,7 @@ def remove(
 
 
 @app.command("from-worldmodel")
+@_with_live_options
 def from_worldmodel(
     file: _File,
     worldmodel: Annotated[Path, typer.Option("--worldmodel", "-w", help="World Model JSON "
@@ -259,14 +259,8 @@ def from_worldmodel(
                                               "m")] = 0.6,
     search_region: Annotated[str | None, typer.Option(
         "--search-region", help="x0,y0,z0,x1,y1,z1: where changes are looked for")] = None,
-    robot: _Robot = None,
-    fleet: _Fleet = None,
-    comparator: _Comparator = "comparator",
-    zenoh_config: _ZConfig = None,
-    mode: _Mode = None,
-    connect: _Connect = None,
-    multicast: _Multicast = None,
-    timeout: _Timeout = 5.0,
+    *,
+    live: Live,
 ) -> None:
     """Regions from a World Model: every box, pallet and obstacle (and a rack's structure)
     occupied, the aisles and empty slots free; region ids are the node ids. Replaces FILE."""
@@ -274,7 +268,6 @@ def from_worldmodel(
     from octodiff.common.scene_graph import SceneGraph, SceneGraphError
     from octodiff.common.worldmodel_regions import regions_from_worldmodel
 
-    live = _live(robot, fleet, comparator, zenoh_config, mode, connect, multicast, timeout)
     try:
         graph, rev = SceneGraph.load(worldmodel)
     except (OSError, SceneGraphError) as e:

@@ -25,6 +25,7 @@ import socket
 import sys
 import time
 import uuid
+from collections.abc import Callable
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated, Any
 
@@ -286,6 +287,39 @@ def _param_states(session: zenoh.Session, selector: str, timeout: float
     return out
 
 
+def _who() -> str:
+    """user@host for a ParamUpdate's ``source`` (the host alone where there is no user name,
+    e.g. a container without a passwd entry)."""
+    try:
+        return f"{getpass.getuser()}@{socket.gethostname()}"
+    except Exception:
+        return socket.gethostname()
+
+
+def _put_params(session: zenoh.Session, key: str, values: dict[str, Any], source: str,
+                timeout: float, settled: Callable[[list[ParamState], str], bool]
+                ) -> tuple[str, list[ParamState]]:
+    """Put a ParamUpdate of ``values`` on ``key``, then ask for the services' ParamStates
+    until ``settled(states, request_id)`` or ``timeout`` s; the request id and the last
+    states (empty: no service answered)."""
+    import zenoh
+
+    from octodiff.common.codec import ZENOH_ENCODING, encode
+    from octodiff.services.base import ParamUpdate
+
+    rid = uuid.uuid4().hex
+    upd = ParamUpdate(values=values, request_id=rid, source=source)
+    session.put(key, encode(upd), encoding=zenoh.Encoding(ZENOH_ENCODING))
+    deadline = time.monotonic() + timeout
+    states: list[ParamState] = []
+    while time.monotonic() < deadline:
+        states = _param_states(session, key, max(0.1, deadline - time.monotonic()))
+        if settled(states, rid):
+            break
+        time.sleep(0.1)
+    return rid, states
+
+
 @param_app.command("set")
 def param_set(
     scope: Annotated[str, typer.Argument(help="robot name, or worldmodel")],
@@ -301,11 +335,7 @@ def param_set(
     multicast: _Multicast = None,
 ) -> None:
     """Change live parameters (all or nothing) and wait for the service to confirm."""
-    import zenoh
-
     from octodiff.common import keys as K
-    from octodiff.common.codec import ZENOH_ENCODING, encode
-    from octodiff.services.base import ParamUpdate
     from octodiff.services.runner import parse_assignments
 
     try:
@@ -319,20 +349,10 @@ def param_set(
             key = K.key(fleet_name, scope, "params", service)
         except K.KeyNameError as e:
             raise _fail(str(e)) from None
-        rid = uuid.uuid4().hex
-        try:
-            who = f"{getpass.getuser()}@{socket.gethostname()}"
-        except Exception:
-            who = socket.gethostname()
-        upd = ParamUpdate(values=values, request_id=rid, source=who)
-        session.put(key, encode(upd), encoding=zenoh.Encoding(ZENOH_ENCODING))
-        deadline = time.monotonic() + timeout
-        states: list[ParamState] = []
-        while time.monotonic() < deadline:
-            states = _param_states(session, key, max(0.1, deadline - time.monotonic()))
-            if states and all(s.last_request_id == rid for s in states):
-                break
-            time.sleep(0.1)
+        # every service that answers on the key (a scope may run several) must confirm
+        rid, states = _put_params(session, key, values, _who(), timeout,
+                                  lambda got, r: bool(got) and all(
+                                      s.last_request_id == r for s in got))
     finally:
         _close(session)
     if not states:

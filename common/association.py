@@ -26,13 +26,27 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    objects of one rack moving by the same small delta, or structure evidence on both sides,
    are the **rack nudged**.
 5. **Missing**: a missing report fitting solid O with no partner is O ``MISSING``, unless O
-   moved in this cycle (then it is more of O's old place).
-6. **New**: an exceeding report no object explains is, inside a rack's box, an ``EXTRA``
+   moved in this cycle (then it is more of O's old place), or the target map, looking inside
+   O (an :class:`~octodiff.common.object_views.ObjectView`), does not see through it
+   (``seen_through``) or still finds it occupied (``empty_ratio``): a sheet of free cells on
+   a face seen at a grazing angle is no missing object. The same view must show a box's
+   content seen through before it is ``EMPTIED`` (rule 3).
+6. **New**: an exceeding report no object explains (nor a rack part: a slab no thicker than
+   ``structure_margin`` that close to one is its surface seen off) is, inside a rack's box,
+   an ``EXTRA``
    box in that rack; elsewhere an ``OBSTACLE`` candidate (the confirmer turns a candidate
-   that moves into a ``PERSON``).
+   that moves into a ``PERSON``); outside racks, within ``same_thing_gap`` of a known
+   obstacle, it is more of that obstacle (one trolley seen as two clusters).
 
-Missing reports that fit nothing, and exceeding reports inside a present solid without a
-missing partner, are explained already (counted, not reported).
+Missing reports that fit nothing or the old place of an object whose move was accepted, and
+exceeding reports inside a present solid without a missing partner, are explained already
+(counted, not reported).
+
+**Registered shifts** (:func:`shift_events`, after the rules): a rack whose own cells sit
+shifted in the target map (:mod:`~octodiff.common.object_shift`) by at least ``shift_min``,
+both against the model map and against its row's median (a calibration error shifts a whole
+row; a nudge one rack), is ``MOVED`` by its shift relative to its row: a nudge of 3-5 cm is
+about one cell, which the voxel comparison takes for misregistration.
 """
 
 from __future__ import annotations
@@ -45,10 +59,12 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from octodiff.common.change_report import ChangeKind, ChangeReport
+from octodiff.common.object_shift import ObjectShift
+from octodiff.common.object_views import ObjectView
 from octodiff.common.scene_graph import SceneGraph, SceneNode
 from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
 
-__all__ = ["AssociationParams", "CycleResult", "WorldIndex", "associate",
+__all__ = ["AssociationParams", "CycleResult", "WorldIndex", "associate", "shift_events",
            "SOLID_NAMES", "STRUCTURE_NAMES"]
 
 FloatArray = npt.NDArray[np.float64]
@@ -71,6 +87,22 @@ class AssociationParams(BaseModel):
     volume_ratio: float = Field(4.0, ge=1.0)
     rack_nudge_max: float = Field(0.12, gt=0.0, description="largest move read as a nudge")
     rack_nudge_spread: float = Field(0.03, gt=0.0, description="deltas agreeing within, m")
+    shift_min: float = Field(0.027, gt=0.0, description="a rack's registered shift (against "
+                             "the model map and against its row, the smaller) that is a move, "
+                             "m: on the supermarket situations (both seeds) unmoved racks "
+                             "reach 2.0 cm under calibration error, the nudges (4.2, 4.6 cm) "
+                             "3.3 and 5.0 cm")
+    same_thing_gap: float = Field(0.15, ge=0.0, description="an unexplained cluster outside "
+                                  "racks this close to a known obstacle is more of it, m")
+    structure_margin: float = Field(0.1, ge=0.0, description="an exceeding slab no thicker "
+                                    "than this (across x or y) within this of a rack part is "
+                                    "the part's own surface (seen a few cm off, or nudged "
+                                    "with its rack), m")
+    seen_through: float = Field(0.22, ge=0.0, le=1.0, description="share of an object's "
+                                "interior the target must see through (free where the model "
+                                "never saw free) before it is missing or emptied")
+    empty_ratio: float = Field(0.15, ge=0.0, le=1.0, description="largest occupied share of "
+                               "the known interior of an object reported missing")
 
 
 @dataclass
@@ -80,6 +112,8 @@ class CycleResult:
     events: list[ObjectEvent] = field(default_factory=list)
     explained: int = 0
     unexplained_missing: int = 0
+    #: missing / emptied reports dropped because the view inside the object disagreed
+    not_seen_through: int = 0
 
 
 @dataclass
@@ -136,6 +170,10 @@ class WorldIndex:
             fill[k] = float(f) if isinstance(f, int | float) and not isinstance(f, bool) else 1.0
         return WorldIndex(list(self.ids), list(self.names), present, self.lo, self.hi,
                           list(self.rack), fill)
+
+    def solid_boxes(self) -> dict[str, tuple[FloatArray, FloatArray]]:
+        """World boxes of the present solids (what can go missing), by id."""
+        return {self.ids[k]: (self.lo[k], self.hi[k]) for k in self.select(SOLID_NAMES)}
 
     def select(self, names: Sequence[str], present: bool | None = True) -> npt.NDArray[np.intp]:
         key = (tuple(names), present)
@@ -207,10 +245,30 @@ def _event(kind: EventKind, rep: _Report | None, *, source: str, stamp: float,
 
 def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str,
               stamp: float, robots: Mapping[str, tuple[FloatArray, FloatArray]] | None = None,
-              params: AssociationParams | None = None) -> CycleResult:
-    """Object-level observations of one robot's comparison cycle (see the module rules)."""
+              params: AssociationParams | None = None,
+              views: Mapping[str, ObjectView] | None = None,
+              vacated: Mapping[str, tuple[FloatArray, FloatArray]] | None = None
+              ) -> CycleResult:
+    """Object-level observations of one robot's comparison cycle (see the module rules).
+    ``views``: what the target map shows inside objects, by id (rules 3 and 5; objects
+    without a view are judged from the reports alone). ``vacated``: the old places of
+    objects whose move the World Model accepted (the model maps still show them there): a
+    missing report there is explained."""
     p = params or AssociationParams()
     out = CycleResult()
+    seen = views or {}
+
+    def gone(k: int) -> bool:
+        """Does the view inside object k (if any) agree that it (or its content) is
+        gone?"""
+        v = seen.get(index.ids[k])
+        if v is None:
+            return True
+        ok = v.seen_through_share >= p.seen_through and v.occupied_share <= p.empty_ratio
+        if not ok:
+            out.not_seen_through += 1
+        return ok
+
     reps = [_Report(r, np.asarray(r.bbox_min, float), np.asarray(r.bbox_max, float),
                     np.asarray(r.center, float)) for r in reports]
     missing = [x for x in reps if x.r.kind is ChangeKind.MISSING]
@@ -221,10 +279,12 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     racks = index.select(("rack",))
     g = p.margin
 
-    def best(x: _Report, cand: npt.NDArray[np.intp]) -> int | None:
+    def best(x: _Report, cand: npt.NDArray[np.intp], grow: float | None = None
+             ) -> int | None:
         if cand.size == 0:
             return None
-        f = _fit(x.lo, x.hi, index.lo[cand] - g, index.hi[cand] + g)
+        m = g if grow is None else grow
+        f = _fit(x.lo, x.hi, index.lo[cand] - m, index.hi[cand] + m)
         ok = f >= p.fit
         if not ok.any():
             return None
@@ -262,16 +322,27 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             x.used = True
     # 3. content of boxes; remember which solid each remaining missing report fits
     miss_obj: list[tuple[_Report, int]] = []
+    old_places = list((vacated or {}).values())
+    vlo = np.asarray([b[0] for b in old_places], np.float64).reshape(-1, 3)
+    vhi = np.asarray([b[1] for b in old_places], np.float64).reshape(-1, 3)
     for x in missing:
         k = best(x, solids)
+        if len(old_places):
+            fv = float(np.max(_fit(x.lo, x.hi, vlo - g, vhi + g)))
+            fk = 0.0 if k is None else float(
+                _fit(x.lo, x.hi, index.lo[k:k + 1] - g, index.hi[k:k + 1] + g)[0])
+            if fv >= p.fit and fv >= fk:  # a moved object's old place, already known
+                out.explained += 1
+                x.used = True
+                continue
         if k is None:
             continue
         if index.names[k] == "box" and inside_sides(x, k):
-            if index.fill[k] > 0:
+            if index.fill[k] <= 0:  # the content of a box known to be empty: in the model
+                out.explained += 1
+            elif gone(k):
                 out.events.append(_event(EventKind.EMPTIED, x, source=source, stamp=stamp,
                                          object_id=index.ids[k], name="box"))
-            else:  # the content of a box known to be empty: already in the model
-                out.explained += 1
             x.used = True
         else:
             miss_obj.append((x, k))
@@ -356,28 +427,63 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             continue
         if k in moved:
             out.explained += 1
-        else:
+        elif gone(k):
             out.events.append(_event(EventKind.MISSING, x, source=source, stamp=stamp,
                                      object_id=index.ids[k], name=index.names[k]))
         x.used = True
     out.unexplained_missing = sum(1 for x in missing if not x.used)
     # 6. new things
+    obstacles = index.select(("obstacle",))
     for j, x in enumerate(exceeding):
         if x.used:
             continue
         if j in exc_in:
             out.explained += 1
             continue
-        ks = best(x, structure)
+        thin = float(np.min((x.hi - x.lo)[:2])) <= p.structure_margin
+        ks = best(x, structure, p.structure_margin if thin else None)
         if ks is not None:
-            out.explained += 1  # a rack part's own surface
+            out.explained += 1  # a rack part's own surface (seen a little off, or nudged)
             continue
         inside = [k for k in racks if bool(np.all(x.c >= index.lo[k]) and
                                            np.all(x.c <= index.hi[k]))]
         if inside:
             out.events.append(_event(EventKind.EXTRA, x, source=source, stamp=stamp,
                                      name="box", parent=index.ids[inside[0]]))
+        elif obstacles.size and bool(np.any(
+                np.all(x.lo - p.same_thing_gap <= index.hi[obstacles], axis=1)
+                & np.all(index.lo[obstacles] - p.same_thing_gap <= x.hi, axis=1))):
+            out.explained += 1  # more of an obstacle already known (one trolley, two parts)
         else:
             out.events.append(_event(EventKind.OBSTACLE, x, source=source, stamp=stamp,
                                      name="obstacle"))
+    return out
+
+
+def shift_events(shifts: Sequence[ObjectShift], index: WorldIndex, *, source: str,
+                 stamp: float, params: AssociationParams | None = None) -> list[ObjectEvent]:
+    """``MOVED`` events of the racks whose registered shift is significant (see the module
+    docstring). A shift is measured against the model map, so what the World Model already
+    moved the rack by since then (its box centre now minus the ``center`` it was measured
+    at) is taken off: a nudge once applied is not reported again. Shifts without a row
+    reference are skipped (a calibration offset cannot be told from a nudge); z is 0 (racks
+    slide on the floor)."""
+    p = params or AssociationParams()
+    pos = {index.ids[k]: int(k) for k in index.select(("rack",))}
+    out: list[ObjectEvent] = []
+    for s in shifts:
+        k = pos.get(s.object_id)
+        rel = s.relative
+        if k is None or rel is None:
+            continue
+        c = (index.lo[k] + index.hi[k]) / 2
+        done = c - np.asarray(s.center, np.float64)
+        d = np.array([rel[0] - done[0], rel[1] - done[1], 0.0])
+        raw = np.array([s.delta[0] - done[0], s.delta[1] - done[1], 0.0])
+        size = float(np.linalg.norm(d))
+        if min(size, float(np.linalg.norm(raw))) < p.shift_min or size > p.rack_nudge_max:
+            continue
+        out.append(_event(EventKind.MOVED, None, source=source, stamp=stamp,
+                          object_id=s.object_id, name="rack", delta=d, center=c,
+                          size=index.hi[k] - index.lo[k], volume=0.0))
     return out

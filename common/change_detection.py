@@ -84,7 +84,11 @@ __all__ = [
     "compare_maps",
     "compare_regions",
     "detect_changes",
+    "box_keys",
     "estimate_alignment",
+    "leaves_in",
+    "rasterize_states",
+    "state_threshold",
 ]
 
 MapLike: TypeAlias = OccupancyMap | LeafSet
@@ -361,13 +365,14 @@ def _common_resolution(model: MapLike, target: MapLike) -> float:
     return rt
 
 
-def _threshold(m: MapLike, params: ComparisonParams) -> float:
+def state_threshold(m: MapLike, params: ComparisonParams) -> float:
+    """Log-odds at and above which a leaf of ``m`` is occupied."""
     if isinstance(m, OccupancyMap):
         return float(m.sensor_model.lo_threshold)
     return float(logodds(params.occupancy_threshold))
 
 
-def _box_keys(lo: F64, hi: F64, res: float) -> tuple[I64, I64]:
+def box_keys(lo: F64, hi: F64, res: float) -> tuple[I64, I64]:
     """Key range of the cells whose centres lie in the box [lo, hi] (metres); may be empty
     (kmin > kmax on some axis)."""
     with np.errstate(over="ignore", invalid="ignore"):
@@ -380,7 +385,7 @@ def _box_keys(lo: F64, hi: F64, res: float) -> tuple[I64, I64]:
 
 def _check_region(region: SearchRegion, res: float) -> tuple[I64, I64]:
     lo, hi = region.arrays()
-    kmin, kmax = _box_keys(lo, hi, res)
+    kmin, kmax = box_keys(lo, hi, res)
     if np.any(kmin > kmax):
         raise ValueError(
             f"empty search region: {region.as_list()} holds no cell centre at resolution "
@@ -397,7 +402,7 @@ def _leaf_key_bounds(leaves: LeafSet) -> tuple[I64, I64] | None:
     return k.min(axis=0), (k + size[:, None] - 1).max(axis=0)
 
 
-def _leaves_in(m: MapLike, kmin: I64 | None = None, kmax: I64 | None = None) -> LeafSet:
+def leaves_in(m: MapLike, kmin: I64 | None = None, kmax: I64 | None = None) -> LeafSet:
     """The known leaves of ``m`` intersecting the key box [kmin, kmax] (all if None)."""
     if kmin is None or kmax is None:
         return m.leaves(ordered=False) if isinstance(m, OccupancyMap) else m
@@ -430,6 +435,13 @@ def _tiles(kmin: I64, kmax: I64, max_cells: int) -> list[tuple[I64, I64]]:
                 if np.all(lo <= hi):
                     out.append((lo, hi))
     return out
+
+
+def rasterize_states(leaves: LeafSet, thr: float, k0: I64, dims: I64) -> npt.NDArray[np.int8]:
+    """Dense grid of ``dims`` cells from key ``k0``: 0 unknown, 1 free, 2 occupied (log-odds
+    ``>= thr``)."""
+    states: npt.NDArray[np.int8] = _grid(leaves, thr, k0, dims)[0]
+    return states
 
 
 def _grid(leaves: LeafSet, thr: float, k0: I64, dims: I64) -> tuple[np.ndarray, np.ndarray]:
@@ -468,8 +480,8 @@ def estimate_alignment(
     hi = (kmax + 1 - KEY_OFFSET).astype(np.float64) * res + params.align_margin
     src_m: MapLike = mleaves if mleaves is not None else model
     src_t: MapLike = tleaves if tleaves is not None else target
-    pm = occupied_centres(src_m, lo, hi, _threshold(model, params))
-    pt = occupied_centres(src_t, lo, hi, _threshold(target, params))
+    pm = occupied_centres(src_m, lo, hi, state_threshold(model, params))
+    pt = occupied_centres(src_t, lo, hi, state_threshold(target, params))
     return align_maps(pm, pt, res, max_distance_cells=params.align_max_distance)
 
 
@@ -487,10 +499,10 @@ def compare_maps(
     am = int(math.ceil(p.align_margin / res)) if p.align else 0
     if p.search_region is not None:
         kmin, kmax = _check_region(p.search_region, res)
-        mleaves = _leaves_in(model, kmin - w - am, kmax + w + am)
-        tleaves = _leaves_in(target, kmin - w - am, kmax + w + am)
+        mleaves = leaves_in(model, kmin - w - am, kmax + w + am)
+        tleaves = leaves_in(target, kmin - w - am, kmax + w + am)
     else:  # the overlap of what both maps know
-        mleaves, tleaves = _leaves_in(model), _leaves_in(target)
+        mleaves, tleaves = leaves_in(model), leaves_in(target)
         mb, tb = _leaf_key_bounds(mleaves), _leaf_key_bounds(tleaves)
         if mb is None or tb is None:
             return InconsistentCells.empty(res)
@@ -499,7 +511,7 @@ def compare_maps(
             return InconsistentCells.empty(res)
     if len(mleaves) == 0 or len(tleaves) == 0:
         return InconsistentCells.empty(res)
-    mthr, tthr = _threshold(model, p), _threshold(target, p)
+    mthr, tthr = state_threshold(model, p), state_threshold(target, p)
     ex_thr, mi_thr = p.exceeding_ratio_for("map"), p.missing_ratio_for("map")
     target_from_model: F64 | None = None
     if p.align:
@@ -513,9 +525,9 @@ def compare_maps(
         dims = g1 - g0 + 1
         if target_from_model is not None:  # the target's cells at the model's cell centres
             t0, t1 = _mapped_key_box(target_from_model, g0, g1, res)
-            ml, tl = _leaves_in(mleaves, g0, g1), _leaves_in(tleaves, t0, t1)
+            ml, tl = leaves_in(mleaves, g0, g1), leaves_in(tleaves, t0, t1)
         elif len(tiles) > 1:
-            ml, tl = _leaves_in(mleaves, g0, g1), _leaves_in(tleaves, g0, g1)
+            ml, tl = leaves_in(mleaves, g0, g1), leaves_in(tleaves, g0, g1)
         else:
             ml, tl = mleaves, tleaves
         if len(ml) == 0 or len(tl) == 0:
@@ -575,13 +587,13 @@ def compare_regions(
     rkmin = np.empty((nreg, 3), dtype=np.int64)
     rkmax = np.empty((nreg, 3), dtype=np.int64)
     for r in range(nreg):  # per region, not per leaf
-        a, b = _box_keys(arr.aabb_min[r], arr.aabb_max[r], res)
+        a, b = box_keys(arr.aabb_min[r], arr.aabb_max[r], res)
         rkmin[r], rkmax[r] = np.maximum(a, skmin), np.minimum(b, skmax)
     live = (rkmin <= rkmax).all(axis=1)
     if not live.any():
         return InconsistentCells.empty(res, arr.ids)
-    leaves = _leaves_in(target, rkmin[live].min(axis=0), rkmax[live].max(axis=0))
-    thr = _threshold(target, p)
+    leaves = leaves_in(target, rkmin[live].min(axis=0), rkmax[live].max(axis=0))
+    thr = state_threshold(target, p)
     occ = leaves.log_odds >= thr
     q = _certainty(leaves.log_odds)
     keys = np.ascontiguousarray(leaves.keys)

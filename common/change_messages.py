@@ -6,7 +6,12 @@ as arrays on the wire (``to_cells`` / ``from_cells``). :class:`ChangeReports` is
 comparison cycle's clusters: a list of :class:`~octodiff.common.change_report.ChangeReport`
 (as :class:`WireChangeReport`, the same model with its enum decodable under the codec's strict
 validation). Both carry the map state they were computed from (``map_seq``, ``scans``,
-``stamp``) so a consumer can tell which frames a verdict covers.
+``stamp``) so a consumer can tell which frames a verdict covers, and, in mode 1 with fixed
+objects to check, the registered shifts of those objects (``shifts``,
+:class:`~octodiff.common.object_shift.ObjectShift`: a rack nudged by about a cell, which the
+cells cannot show), and with a World Model the looks inside the objects the missing cells
+touch (``views``, :class:`~octodiff.common.object_views.ObjectView`). Both are optional
+(empty by default), so messages without them still decode.
 """
 
 from __future__ import annotations
@@ -20,6 +25,8 @@ from pydantic import BeforeValidator, Field
 from octodiff.common.change_detection import InconsistentCells
 from octodiff.common.change_report import ChangeKind, ChangeReport
 from octodiff.common.codec import ArraySpec, Message
+from octodiff.common.object_shift import ObjectShift
+from octodiff.common.object_views import ObjectView
 from octodiff.common.regions import RegionId
 
 __all__ = ["ChangeReports", "InconsistentCellsMessage", "WireChangeReport"]
@@ -46,10 +53,17 @@ class InconsistentCellsMessage(Message):
     volume: Annotated[npt.NDArray[np.float64], ArraySpec("<f8", ("N",), finite=True)]
     cells: Annotated[npt.NDArray[np.int64], ArraySpec("<i8", ("N",))]
     region_ids: tuple[RegionId, ...] = ()
+    #: registered shifts of the fixed objects (mode 1 with a fixed-objects file)
+    shifts: tuple[ObjectShift, ...] = Field(default=(), max_length=10_000)
+    #: looks inside the World Model objects this cycle's missing cells touch (mode 1 with a
+    #: World Model): the evidence a "missing" claim needs
+    views: tuple[ObjectView, ...] = Field(default=(), max_length=10_000)
 
     @classmethod
     def from_cells(cls, c: InconsistentCells, *, stamp: float, source: str = "",
-                   map_seq: int = 0, scans: int = 0) -> InconsistentCellsMessage:
+                   map_seq: int = 0, scans: int = 0,
+                   shifts: tuple[ObjectShift, ...] = (),
+                   views: tuple[ObjectView, ...] = ()) -> InconsistentCellsMessage:
         return cls(stamp=stamp, source=source, mode="regions" if c.region_ids else "map",
                    map_seq=map_seq, scans=scans, resolution=c.resolution,
                    box_min=np.asarray(c.box_min, np.float64),
@@ -59,7 +73,8 @@ class InconsistentCellsMessage(Message):
                    ratio=np.asarray(c.ratio, np.float32),
                    region=np.asarray(c.region, np.int32),
                    volume=np.asarray(c.volume, np.float64),
-                   cells=np.asarray(c.cells, np.int64), region_ids=tuple(c.region_ids))
+                   cells=np.asarray(c.cells, np.int64), region_ids=tuple(c.region_ids),
+                   shifts=tuple(shifts), views=tuple(views))
 
     def to_cells(self) -> InconsistentCells:
         if self.kind.size and (int(self.region.max()) >= len(self.region_ids)
@@ -96,6 +111,10 @@ class ChangeReports(Message):
     scans: int = Field(0, ge=0)
     cycle: int = Field(0, ge=0)  # clustering cycles of the publisher so far
     changes: tuple[WireChangeReport, ...] = Field(default=(), max_length=100_000)
+    #: the cycle's registered shifts of fixed objects (passed on from the cells message)
+    shifts: tuple[ObjectShift, ...] = Field(default=(), max_length=10_000)
+    #: the cycle's looks inside objects (passed on from the cells message)
+    views: tuple[ObjectView, ...] = Field(default=(), max_length=10_000)
 
     @classmethod
     def of(cls, reports: list[ChangeReport] | tuple[ChangeReport, ...], **kw: object

@@ -51,7 +51,9 @@ Adding a message type
 Subclass :class:`Message`, set ``SCHEMA`` and ``VERSION``; the class registers itself. Rules
 for a model that decodes under strict validation: use ``tuple[...]`` (not ``list``) for
 sequences, ``Literal`` or ``Annotated[MyEnum, BeforeValidator(MyEnum)]`` for enums (strict
-validation takes only Enum instances). Bump ``VERSION`` on any change of
+validation takes only Enum instances). A validator must not make a non-finite float out of
+finite input: :func:`decode` checks the floats of the raw payload and, when all are finite,
+skips the models' own non-finite walk. Bump ``VERSION`` on any change of
 meaning or layout; decoders accept only their own version.
 """
 
@@ -68,7 +70,7 @@ from typing import Any, ClassVar, TypeVar, get_args, overload
 import msgpack
 import numpy as np
 import numpy.typing as npt
-from pydantic import BaseModel, ConfigDict, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, ValidationError, ValidationInfo, model_validator
 from pydantic_core import core_schema
 
 __all__ = [
@@ -107,6 +109,8 @@ MAX_NDIM = 8
 
 _ND = "__nd__"
 _WIRE = "octodiff.wire"  # validation context flag: the input came off the wire
+#: validation context flag: the raw payload holds no non-finite float (decode() scanned it)
+_ALL_FINITE = "octodiff.all_finite"
 _SCHEMA_RE = re.compile(r"^[A-Za-z][A-Za-z0-9_]*(\.[A-Za-z][A-Za-z0-9_]*)*$")
 _RESERVED_FIELDS = frozenset({"schema", "version"})
 
@@ -419,7 +423,7 @@ class Message(BaseModel):
         _REGISTRY[name] = cls
 
     @model_validator(mode="after")
-    def _check_message(self) -> Message:
+    def _check_message(self, info: ValidationInfo) -> Message:
         dims: dict[str, tuple[int, str]] = {}
         for name, specs in self._ARRAY_FIELDS.items():
             arr = getattr(self, name)
@@ -436,6 +440,10 @@ class Message(BaseModel):
                                 f"{dims[d][1]!r}"
                             )
                         dims.setdefault(d, (n, name))
+        if info.context is not None and info.context.get(_ALL_FINITE):
+            # decode() found no non-finite float anywhere in the payload: skip the walk
+            # (nested messages would each repeat it; it was most of a small message's cost)
+            return self
         for name, v in self.__dict__.items():
             if name in self.ALLOW_NONFINITE:
                 continue
@@ -521,24 +529,39 @@ class _TooMany(Exception):
     pass
 
 
-_SCALARS = (str, bytes, int, float, bool, type(None))
+_SCALAR_TYPES = frozenset({str, bytes, int, bool, type(None)})
 
 
-def _check_tree(obj: Any) -> None:
-    """Iteratively: only msgpack's plain types, nesting at most MAX_DEPTH."""
-    stack: list[tuple[Any, int]] = [(obj, 0)]
-    while stack:
-        o, d = stack.pop()
-        if isinstance(o, _SCALARS):
-            continue
-        if d >= MAX_DEPTH:
+def _check_tree(obj: Any) -> bool:
+    """Only msgpack's plain types, nesting at most MAX_DEPTH; True if every float in ``obj``
+    is finite. One container level at a time (no recursion, no per-value depth), and
+    ``type() is`` tests: this walk visits every value of every message."""
+    level = [obj] if type(obj) in (dict, tuple) else []
+    if not level:
+        if type(obj) is float:
+            return math.isfinite(obj)
+        if type(obj) not in _SCALAR_TYPES:
+            raise DecodeError(f"unsupported msgpack value {type(obj).__name__}")
+        return True
+    finite = True
+    depth = 0
+    while level:
+        if depth >= MAX_DEPTH:
             raise DecodeError(f"nested deeper than {MAX_DEPTH} levels")
-        if isinstance(o, dict):
-            stack.extend((v, d + 1) for v in o.values())
-        elif isinstance(o, tuple | list):
-            stack.extend((v, d + 1) for v in o)
-        else:
-            raise DecodeError(f"unsupported msgpack value {type(o).__name__}")
+        below: list[Any] = []
+        for o in level:
+            for v in (o.values() if type(o) is dict else o):
+                t = type(v)
+                if t is dict or t is tuple:
+                    below.append(v)
+                elif t is float:
+                    if finite and not math.isfinite(v):
+                        finite = False
+                elif t not in _SCALAR_TYPES:
+                    raise DecodeError(f"unsupported msgpack value {t.__name__}")
+        level = below
+        depth += 1
+    return finite
 
 
 def _as_bytes(data: Any) -> bytes | bytearray | memoryview:
@@ -553,19 +576,29 @@ def _as_bytes(data: Any) -> bytes | bytearray | memoryview:
 
 
 def _unpack(data: bytes | bytearray | memoryview, max_bytes: int) -> Any:
+    return _unpack_checked(data, max_bytes)[0]
+
+
+def _unpack_checked(data: bytes | bytearray | memoryview, max_bytes: int) -> tuple[Any, bool]:
+    """The unpacked tree, and whether every float in it is finite."""
     if len(data) > max_bytes:
         raise DecodeError(f"message is {len(data)} bytes, more than the limit {max_bytes}")
     if len(data) == 0:
         raise DecodeError("empty payload")
-    budget = _Budget(MAX_ITEMS)
+    # every array or map element takes at least one byte, so a payload of at most MAX_ITEMS
+    # bytes cannot exceed the budget: the counting hooks (a Python call per container) are
+    # only needed above that
+    hooks: dict[str, Any] = {}
+    if len(data) > MAX_ITEMS:
+        budget = _Budget(MAX_ITEMS)
+        hooks = {"list_hook": budget.seq, "object_hook": budget.obj}
     try:
         obj = msgpack.unpackb(
             data,
             use_list=False,
             raw=False,
             strict_map_key=True,
-            list_hook=budget.seq,
-            object_hook=budget.obj,
+            **hooks,
             max_str_len=MAX_STR_LEN,
             max_bin_len=max_bytes,
             max_array_len=MAX_ITEMS,
@@ -590,8 +623,7 @@ def _unpack(data: bytes | bytearray | memoryview, max_bytes: int) -> Any:
             raise DecodeError(f"malformed msgpack: truncated, the {len(data)}-byte payload "
                               "ends inside a value") from None
         raise DecodeError(f"malformed msgpack: {_printable(text, 200)}") from None
-    _check_tree(obj)
-    return obj
+    return obj, _check_tree(obj)
 
 
 def _header(obj: Any, expected: type[Message] | None) -> type[Message]:
@@ -656,11 +688,14 @@ def decode(
     """The message in ``data``. ``expected``: the type (or a base type) it must be.
     Anything wrong raises :class:`DecodeError`; a non-bytes argument raises ``TypeError``."""
     buf = _as_bytes(data)
-    obj = _unpack(buf, max_bytes)
+    obj, finite = _unpack_checked(buf, max_bytes)
     cls = _header(obj, expected)
     fields = {k: v for k, v in obj.items() if k not in _RESERVED_FIELDS}
+    # validators make no non-finite float of finite input, so with none in the payload the
+    # models' non-finite walk has nothing to find (with one, it runs and names the field)
+    ctx = {_WIRE: True, _ALL_FINITE: True} if finite else {_WIRE: True}
     try:
-        msg = cls.model_validate(fields, strict=True, context={_WIRE: True})
+        msg = cls.model_validate(fields, strict=True, context=ctx)
     except ValidationError as e:
         raise DecodeError(summarize_validation_error(e), cls.SCHEMA) from None
     except Exception as e:  # a validator that raised something else on hostile input

@@ -10,19 +10,24 @@ and not in this one is *withdrawn* by that robot.
 A track is confirmed (emitted once, as one merged :class:`ObjectEvent`) when
 
 * it was observed in at least ``min_observations`` cycles over at least ``min_seconds`` of
-  sensor time, without a moment when no robot reported it (a flicker starts over); a cycle
-  whose report repeats the robot's previous one exactly (same volume, confidence and size)
-  below ``certain`` confidence is no new observation: every cycle compares the whole map, so
-  a region nobody looked at again is reported again unchanged, and weak evidence (a surface
-  crossed by a few grazing rays, the trail of something that moved on) must not grow into a
-  change by mere repetition,
+  sensor time, without a moment when no robot reported it (a flicker starts over). For a
+  *new thing* (extra box, obstacle) a cycle whose report repeats the robot's previous one
+  exactly (same volume, confidence and size) below ``certain`` confidence is no new
+  observation: every cycle compares the whole map, so a region nobody looked at again is
+  reported again unchanged, and the trail of something that moved on must not grow into an
+  obstacle by mere repetition. For a *known object* (``repeats_count_for_objects``) the
+  repeat counts: an object seen going in one glimpse and not looked at again is still gone
+  after ``min_seconds``; what keeps weak evidence about known objects out (a face crossed by
+  grazing rays) is the look inside the object (`object_views`, association rules 3 and 5),
 * the robots currently reporting it outnumber the robots that reported it and stopped, and
   no other live track about the same object has as much support (two robots telling
   different stories wait for more evidence),
 * the robots' estimates agree: move deltas within ``agree_tolerance`` of their median (the
   merged event carries the median).
 
-A new-thing track whose position wanders more than ``person_motion`` is a **person** (or
+A new-thing track within ``same_thing_gap`` of one already written is part of that thing
+(two clusters of one trolley) and not written again. A new-thing track whose position
+wanders more than ``person_motion`` is a **person** (or
 anything else that moves): it is emitted once as a ``PERSON`` event, for a notification,
 and never becomes an obstacle; a new thing is confirmed only while it stays within
 ``still_radius`` of where it was first seen. Tracks without support for ``expire_seconds``
@@ -56,7 +61,7 @@ class ConfirmationParams(BaseModel):
     model_config = ConfigDict(frozen=True, extra="forbid")
 
     min_observations: int = Field(3, ge=1, description="cycles a change must be seen in")
-    min_seconds: float = Field(1.0, ge=0.0, description="sensor time it must persist, s")
+    min_seconds: float = Field(4.0, ge=0.0, description="sensor time it must persist, s")
     expire_seconds: float = Field(10.0, gt=0.0, description="forget unsupported tracks after")
     gate: float = Field(0.5, gt=0.0, description="new-thing tracks follow clusters within, m")
     person_motion: float = Field(0.5, gt=0.0, description="a new thing moving this far is a "
@@ -64,6 +69,15 @@ class ConfirmationParams(BaseModel):
     still_radius: float = Field(0.25, gt=0.0, description="a new thing is confirmed only if "
                                 "it stayed within this of where it was first seen, m")
     agree_tolerance: float = Field(0.1, gt=0.0, description="robots' deltas agree within, m")
+    same_thing_gap: float = Field(0.15, ge=0.0, description="a new thing whose box comes "
+                                  "this close to one already written is part of it (one "
+                                  "trolley seen as two clusters), m")
+    repeats_count_for_objects: bool = Field(
+        True, description="a known object's evidence repeated unchanged still counts as an "
+        "observation: the model map keeps showing what it showed, and nothing the robot saw "
+        "since contradicts it (an object seen in one glimpse and never again is confirmed "
+        "after min_seconds); evidence that shrinks never counts, and a new thing's must grow "
+        "or be certain")
     certain: float = Field(0.65, ge=0.0, le=1.0, description="a report this confident counts "
                            "as an observation even when it repeats the last one (cells at "
                            "the sensor model's clamping give ~0.72)")
@@ -106,6 +120,7 @@ class Confirmer:
         self._by_robot: dict[str, set[tuple[str, str]]] = {}
         self._next = 0
         self.expired_unconfirmed = 0
+        self.same_thing = 0  # new-thing tracks not written: next to one already written
 
     def _spatial_track(self, e: ObjectEvent) -> tuple[str, str]:
         c = np.asarray(e.center)
@@ -168,7 +183,8 @@ class Confirmer:
             t = self.tracks[key]
             said = frozenset(evidence[key])
             before = t.evidence.get(robot)
-            if t.observations == 0 or key in certain or (
+            repeat_counts = t.object_id is not None and self.params.repeats_count_for_objects
+            if t.observations == 0 or key in certain or (said == before and repeat_counts) or (
                     said != before and _volume(said) >= _volume(before)):
                 t.observations += 1
             t.evidence[robot] = said
@@ -209,8 +225,23 @@ class Confirmer:
             if float(np.max(np.linalg.norm(arr - med, axis=1))) > p.agree_tolerance:
                 return None
             delta = med
+        if t.kind in _SPATIAL and self._next_to_emitted(t):
+            t.emitted = True  # another cluster of a new thing already written: not twice
+            self.same_thing += 1
+            return None
         t.emitted = True
         return self._event(t, t.kind, delta)
+
+    def _next_to_emitted(self, t: Track) -> bool:
+        lo, hi = t.centre - t.size / 2, t.centre + t.size / 2
+        g = self.params.same_thing_gap
+        for o in self.tracks.values():
+            if o is t or not o.emitted or o.person or o.kind not in _SPATIAL:
+                continue
+            olo, ohi = o.centre - o.size / 2, o.centre + o.size / 2
+            if bool(np.all(lo - g <= ohi) and np.all(olo - g <= hi)):
+                return True
+        return False
 
     def _event(self, t: Track, kind: EventKind, delta: np.ndarray | None = None
                ) -> ObjectEvent:

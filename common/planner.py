@@ -21,9 +21,16 @@ import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
-from octodiff.common.association import AssociationParams, WorldIndex, associate
+from octodiff.common.association import (
+    AssociationParams,
+    WorldIndex,
+    associate,
+    shift_events,
+)
 from octodiff.common.change_report import ChangeReport
 from octodiff.common.confirmation import ConfirmationParams, Confirmer
+from octodiff.common.object_shift import ObjectShift
+from octodiff.common.object_views import ObjectView
 from octodiff.common.scene_graph import SceneGraph
 from octodiff.common.worldmodel import Rejection, WorldModel
 from octodiff.common.worldmodel_messages import (
@@ -47,7 +54,7 @@ class WorldModelParams(BaseModel):
     margin: float = Field(0.05, ge=0.0)
     fit: float = Field(0.5, gt=0.0, le=1.0)
     min_observations: int = Field(3, ge=1)
-    min_seconds: float = Field(1.0, ge=0.0)
+    min_seconds: float = Field(4.0, ge=0.0)
     expire_seconds: float = Field(10.0, gt=0.0)
     person_motion: float = Field(0.5, gt=0.0)
     still_radius: float = Field(0.25, gt=0.0)
@@ -58,8 +65,17 @@ class WorldModelParams(BaseModel):
     #: a robot's poses this recent (sensor time) explain clusters as that robot
     robot_trail_seconds: float = Field(10.0, ge=0.0)
 
+    #: a missing / emptied object must be seen through and empty inside (ObjectView)
+    seen_through: float = Field(0.22, ge=0.0, le=1.0)
+    empty_ratio: float = Field(0.15, ge=0.0, le=1.0)
+
+    #: a rack's registered shift that is a move (against the model map and its row), m
+    shift_min: float = Field(0.027, gt=0.0)
+
     def association(self) -> AssociationParams:
-        return AssociationParams(margin=self.margin, fit=self.fit)
+        return AssociationParams(margin=self.margin, fit=self.fit,
+                                 seen_through=self.seen_through, empty_ratio=self.empty_ratio,
+                                 shift_min=self.shift_min)
 
     def confirmation(self) -> ConfirmationParams:
         return ConfirmationParams(
@@ -139,6 +155,9 @@ class Planner:
         self.wm.move_tolerance = self.params.move_tolerance
         self.confirmer = Confirmer(self.params.confirmation())
         self._index: tuple[int, WorldIndex] | None = None
+        #: where moved objects were when the robots' model maps were made (their first box
+        #: before an accepted move): those maps keep showing them there
+        self.vacated: dict[str, tuple[FloatArray, FloatArray]] = {}
 
     def set_params(self, params: WorldModelParams) -> None:
         self.params = params
@@ -160,14 +179,20 @@ class Planner:
     def cycle(self, source: str, stamp: float, reports: Sequence[ChangeReport], *,
               robots: Mapping[str, tuple[FloatArray, FloatArray]] | None = None,
               now: float = 0.0,
-              persist: Callable[[WorldModelUpdate], bool] | None = None) -> CycleOutcome:
+              persist: Callable[[WorldModelUpdate], bool] | None = None,
+              views: Sequence[ObjectView] = (),
+              shifts: Sequence[ObjectShift] = ()) -> CycleOutcome:
         """One comparison cycle of ``source`` at sensor time ``stamp``; ``now`` stamps the
-        accepted updates (planner time)."""
+        accepted updates (planner time); ``views``: the cycle's looks inside objects;
+        ``shifts``: the cycle's registered rack shifts (:func:`shift_events`)."""
         p = self.params
         out = CycleOutcome()
         kept = [r for r in reports if r.confidence >= p.min_confidence]
         out.events = associate(kept, self.index(), source=source, stamp=stamp, robots=robots,
-                               params=p.association()).events
+                               params=p.association(),
+                               views={v.id: v for v in views}, vacated=self.vacated).events
+        out.events += shift_events(shifts, self.index(), source=source, stamp=stamp,
+                                   params=p.association())
         out.confirmed = sorted(self.confirmer.observe(source, stamp, out.events),
                                key=lambda e: (e.last_seen, e.sources, e.kind.value,
                                               e.object_id or ""))
@@ -177,10 +202,15 @@ class Planner:
                 self.rejected["person"] += 1
                 continue
             before = self.wm.graph  # accept() writes a new graph, this one stays as it was
+            was = before.world_box(e.object_id) if (
+                e.kind is EventKind.MOVED and e.object_id is not None
+                and e.object_id in before) else None
             u = self.wm.accept(e, stamp=now)
             if isinstance(u, Rejection):
                 self.rejected[u.reason] += 1
                 continue
+            if was is not None and e.object_id is not None:
+                self.vacated.setdefault(e.object_id, was)
             self._carry_index(before, u)
             if persist is not None and not persist(u):  # durable before anything builds on it
                 out.stopped = True

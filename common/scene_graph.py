@@ -93,8 +93,17 @@ class BoundingVolume(BaseModel):
             v = v[:-1]
         if len(v) > MAX_POLYLINE:
             raise ValueError(f"more than {MAX_POLYLINE} vertices")
-        p = np.asarray(v, np.float64)
-        area = 0.5 * float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
+        if len(v) <= 64:  # numpy's per-call overhead is ~15 us, this loop ~1 us at 4 vertices
+            twice = 0.0
+            x0, y0 = v[-1]
+            for x1, y1 in v:
+                twice += x0 * y1 - x1 * y0
+                x0, y0 = x1, y1
+            area = 0.5 * twice
+        else:
+            p = np.asarray(v, np.float64)
+            area = 0.5 * float(np.sum(p[:, 0] * np.roll(p[:, 1], -1)
+                                      - np.roll(p[:, 0], -1) * p[:, 1]))
         if abs(area) < 1e-12:
             raise ValueError("polyline encloses no area (fewer than 3 distinct, non-collinear "
                              "vertices)")

@@ -4,8 +4,10 @@
 Each comparison cycle's cells are grouped by adjacency (:func:`cluster_changes`: exceeding
 and missing apart, each region apart, necks split, thin sheets and clusters under
 ``min_volume`` dropped) and the surviving clusters published as one :class:`ChangeReports`
-(the complete list of that cycle). Live parameters: the :class:`ComparisonParams` (the
-clustering filters ``min_volume``, ``neck_ratio``, ``min_thickness``, ``cluster_epsilon``).
+(the complete list of that cycle), with the cycle's registered shifts of fixed objects and
+looks inside objects passed on as they came (``shifts``, ``views``). Live parameters: the
+:class:`ComparisonParams` (the clustering filters ``min_volume``, ``neck_ratio``,
+``min_thickness``, ``cluster_epsilon``).
 
 While the planner (the fleet's ``worldmodel`` service) is unreachable -- its liveliness
 token gone: router or planner restarting, Wi-Fi down -- the reports wait in an
@@ -76,7 +78,8 @@ class ClustererService(Service[ClustererSettings, ComparisonParams]):
         reports = cluster_changes(cells, self.params, source=source, stamp=msg.stamp)
         self.cycles += 1
         out = ChangeReports.of(reports, stamp=msg.stamp, source=source, map_seq=msg.map_seq,
-                               scans=msg.scans, cycle=self.cycles)
+                               scans=msg.scans, cycle=self.cycles, shifts=msg.shifts,
+                               views=msg.views)
         if self.outbox is None:
             self.publish(self.out_key, out)
         else:

@@ -15,16 +15,32 @@ mode 2, ``regions``: the whole regions model (``search_region`` + ``regions``), 
 file's. Replacing it (``octodiff regions add|remove FILE --robot R`` puts the edited file
 there) takes effect at the next cycle without a restart; the ``params/comparator`` queryable
 answers the regions in use (the viz service shows them from there).
+
+Mode 1 with ``fixed_file`` (JSON/YAML ``{id: [xmin, ymin, zmin, xmax, ymax, zmax]}`` or
+``{id: {"box": [...], "group": row}}``, as
+:func:`~octodiff.common.worldmodel_regions.fixed_from_worldmodel` makes it from the World
+Model's racks) also registers each of those objects' cells against the model every cycle
+(:func:`~octodiff.common.object_shift.estimate_shifts`, live parameters ``shift``) and sends
+the shifts with the cells: a rack nudged by a cell or so, which the cells cannot show.
+
+Mode 1 with a World Model (``worldmodel_file``, a scene-graph file, or ``worldmodel_live``,
+the fleet planner's copy kept by a replica on this session) looks inside the objects the
+cycle's missing cells touch (:func:`~octodiff.common.object_views.view_objects`) and sends
+those views with the cells, so the planner reports an object missing only when the live map
+sees through it; without a ``fixed_file`` its racks are also the fixed objects.
 """
 
 from __future__ import annotations
 
 import time
+from pathlib import Path
 from typing import Any
 
+import yaml
 import zenoh
 from pydantic import Field, model_validator
 
+from octodiff.common.association import WorldIndex
 from octodiff.common.change_detection import compare_maps, compare_regions
 from octodiff.common.change_messages import InconsistentCellsMessage
 from octodiff.common.change_report import ComparisonParams
@@ -33,14 +49,25 @@ from octodiff.common.keys import RobotKeys
 from octodiff.common.leaves import LeafSet
 from octodiff.common.map_delta import MapReplica
 from octodiff.common.map_messages import MapDelta, MapSnapshot
+from octodiff.common.object_shift import (
+    Box,
+    ObjectShift,
+    ShiftParams,
+    estimate_shifts,
+    parse_fixed,
+)
+from octodiff.common.object_views import ObjectView, touched, view_objects
 from octodiff.common.octomap_io import load_octomap, read_octomap
 from octodiff.common.regions import RegionModel, load_regions
+from octodiff.common.worldmodel_regions import fixed_from_worldmodel
 from octodiff.services.base import Service, ServiceSettings
+from octodiff.services.worldmodel_source import WorldModelSource
 
 #: Longest a change waits for a comparison because more deltas keep queueing.
 MAX_HOLD_S = 0.25
 
-__all__ = ["ComparatorParams", "ComparatorService", "ComparatorSettings", "regions_in_use"]
+__all__ = ["ComparatorParams", "ComparatorService", "ComparatorSettings", "load_fixed",
+           "regions_in_use"]
 
 
 class ComparatorParams(ComparisonParams):
@@ -49,6 +76,8 @@ class ComparatorParams(ComparisonParams):
     regions: RegionModel | None = Field(
         None, description="mode 2: the regions model in use (search_region + regions); "
         "replace it to change the regions at runtime")
+    shift: ShiftParams = Field(default_factory=ShiftParams, description="mode 1 with a "
+                               "fixed_file: how the fixed objects' shifts are estimated")
 
 
 class ComparatorSettings(ServiceSettings):
@@ -58,11 +87,27 @@ class ComparatorSettings(ServiceSettings):
     sync_on_start: bool = True
     sync_timeout: float = Field(3.0, gt=0)
     queue_size: int = Field(256, ge=1, le=1_000_000)
+    #: mode 1: objects whose shift is registered every cycle (JSON/YAML, see the module doc)
+    fixed_file: str | None = None
+    #: mode 1: the World Model whose objects are looked inside (and whose racks are
+    #: registered when there is no fixed_file): a scene-graph file, fixed for the run ...
+    worldmodel_file: str | None = None
+    #: ... or the fleet planner's live copy (a replica on this service's session)
+    worldmodel_live: bool = False
 
     @model_validator(mode="after")
     def _one_model(self) -> ComparatorSettings:
         if (self.model_file is None) == (self.regions_file is None):
             raise ValueError("set exactly one of model_file and regions_file")
+        if self.fixed_file is not None and self.model_file is None:
+            raise ValueError("fixed_file is for mode 1 (model_file): shifts are registered "
+                             "against a model map")
+        if (self.worldmodel_file is not None or self.worldmodel_live) \
+                and self.model_file is None:
+            raise ValueError("worldmodel_file / worldmodel_live are for mode 1 (model_file): "
+                             "objects are looked inside against a model map")
+        if self.worldmodel_file is not None and self.worldmodel_live:
+            raise ValueError("set at most one of worldmodel_file and worldmodel_live")
         return self
 
 
@@ -97,6 +142,16 @@ class ComparatorService(Service[ComparatorSettings, ComparatorParams]):
             assert self.params.regions is not None
             self.model = self.params.regions.model_copy(deep=True)
             self.set_metric("regions", len(self.model.regions))
+        self.fixed: tuple[dict[str, Box], dict[str, str]] = ({}, {})
+        if s.fixed_file is not None:
+            self.fixed = load_fixed(s.fixed_file)
+            self.set_metric("fixed_objects", len(self.fixed[0]))
+        self.objects: WorldModelSource | None = None
+        if s.worldmodel_file is not None:
+            self.objects = WorldModelSource.from_file(s.worldmodel_file)
+        elif s.worldmodel_live:
+            self.objects = WorldModelSource.live(self.session, s.fleet)
+        self._objects_rev = -1
         self.replica = MapReplica()
         self.dirty = False
         self.cycles = 0
@@ -184,17 +239,50 @@ class ComparatorService(Service[ComparatorSettings, ComparatorParams]):
         if len(target) == 0:
             return
         p = self.params
+        shifts: tuple[ObjectShift, ...] = ()
+        views: tuple[ObjectView, ...] = ()
         if isinstance(self.model, RegionModel):
             cells = compare_regions(self.model, target, p)
         else:
             cells = compare_maps(self.model, target, p)
+            index = self._world_index()
+            if index is not None:
+                solids = index.solid_boxes()
+                views = tuple(view_objects(self.model, target,
+                                           {i: solids[i] for i in touched(solids, cells)},
+                                           params=p))
+                self.set_metric("views", len(views))
+            if self.fixed[0]:
+                sp = p.shift.model_copy(update={"occupancy_threshold": p.occupancy_threshold})
+                shifts = tuple(estimate_shifts(self.model, target, self.fixed[0], sp,
+                                               self.fixed[1]))
+                self.set_metric("shifts", len(shifts))
         self.cycles += 1
         self.publish(self.cells_key, InconsistentCellsMessage.from_cells(
             cells, stamp=self.replica.stamp, source=self.scope, map_seq=self.replica.seq,
-            scans=self.replica.scans))
+            scans=self.replica.scans, shifts=shifts, views=views))
         self.set_metric("cycle_ms", 1e3 * (time.perf_counter() - t0))
         self.set_metric("cycles", self.cycles)
         self.set_metric("cells", len(cells))
+
+    def _world_index(self) -> WorldIndex | None:
+        """The World Model's index now; its racks become the fixed objects when no
+        fixed_file was given (again whenever the revision changed)."""
+        if self.objects is None:
+            return None
+        index = self.objects.index()
+        graph = self.objects.current()
+        if index is not None and graph is not None and self.settings.fixed_file is None \
+                and self.objects.revision != self._objects_rev:
+            self._objects_rev = self.objects.revision
+            self.fixed = parse_fixed(fixed_from_worldmodel(graph))
+            self.set_metric("fixed_objects", len(self.fixed[0]))
+        return index
+
+    def teardown(self) -> None:
+        if self.objects is not None:
+            self.objects.close()
+        super().teardown()
 
     def on_params(self, old: ComparatorParams, new: ComparatorParams) -> None:
         if new.regions != old.regions:
@@ -208,6 +296,25 @@ class ComparatorService(Service[ComparatorSettings, ComparatorParams]):
             self.set_metric("regions", len(self.model.regions))
             self.log.info("regions replaced: %d region(s)", len(self.model.regions))
         self.dirty = True
+
+
+#: largest fixed-objects file read (a site's racks are a few hundred)
+MAX_FIXED_FILE_BYTES = 4 << 20
+
+
+def load_fixed(path: str | Path) -> tuple[dict[str, Box], dict[str, str]]:
+    """Boxes and groups of a fixed-objects file (JSON or YAML, see the module docstring)."""
+    p = Path(path)
+    try:
+        if p.stat().st_size > MAX_FIXED_FILE_BYTES:
+            raise ValueError(f"fixed_file {p}: larger than {MAX_FIXED_FILE_BYTES} bytes")
+        doc = yaml.safe_load(p.read_text("utf-8"))  # YAML reads JSON too
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as e:
+        raise ValueError(f"fixed_file {p}: cannot read: {' '.join(str(e).split())}") from None
+    try:
+        return parse_fixed(doc)
+    except ValueError as e:
+        raise ValueError(f"fixed_file {p}: {e}") from None
 
 
 def regions_in_use(values: dict[str, Any]) -> RegionModel | None:

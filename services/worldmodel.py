@@ -6,8 +6,8 @@ The service (scope ``worldmodel``):
   with nothing acknowledged lost) or, for a new store, from ``worldmodel_file`` (a scene
   graph JSON document, :mod:`octodiff.common.scene_graph`);
 * listens to every robot's ``changes``: per message, the :class:`~octodiff.common.planner.Planner`
-  associates the clusters with objects, confirms what persists and agrees and applies the
-  merge rule; each accepted update is **written to the
+  associates the clusters (and the registered rack shifts) with objects, confirms what
+  persists and agrees and applies the merge rule; each accepted update is **written to the
   store before it is announced** on ``worldmodel/delta``; one the store cannot take (disk
   full, I/O error) is dropped and the model goes back to the stored revision (metrics
   ``store_errors``, ``updates_dropped``);
@@ -150,7 +150,8 @@ class WorldModelService(Service[WorldModelSettings, WorldModelParams]):
         s = self.settings
         out = self.planner.cycle(source, msg.stamp, msg.changes,
                                  robots=self.robot_boxes(source, msg.stamp), now=time.time(),
-                                 persist=self._stored if self.store is not None else None)
+                                 persist=self._stored if self.store is not None else None,
+                                 shifts=msg.shifts, views=msg.views)
         self.log.debug("%s @%.3f: %d reports -> %s -> %d confirmed", source, msg.stamp,
                        len(msg.changes), [f"{e.kind.value}:{e.object_id}" for e in out.events],
                        len(out.confirmed))

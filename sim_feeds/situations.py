@@ -8,7 +8,9 @@ driven through the situation scene as the live pipeline would see it (:func:`dri
   stamp) and integrated into a **live map**; every ``cycle_frames`` frames one comparison
   cycle runs on it (``compare_maps`` + ``cluster_changes`` at the default
   :class:`ComparisonParams` and the set's search region, stamp = sensor time), as the
-  comparator and clusterer services do;
+  comparator and clusterer services do, and the World Model's racks are registered against
+  the model map (:func:`~octodiff.common.object_shift.estimate_shifts`, as the comparator's
+  ``fixed_file`` makes it do);
 * each cycle's reports go to :func:`associate` with the World Model's current index and the
   other robots' boxes over the planner's robot trail (their poses up to that stamp, as the
   worldmodel service keeps them from ``pose`` messages), then to a :class:`Confirmer`;
@@ -48,6 +50,8 @@ from pydantic import BaseModel, ConfigDict, Field
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_detection import cluster_changes, compare_maps
 from octodiff.common.change_report import ChangeReport, ComparisonParams
+from octodiff.common.object_shift import estimate_shifts, parse_fixed
+from octodiff.common.object_views import touched, view_objects
 from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.planner import CycleOutcome, Planner, WorldModelParams, notifications_for
 from octodiff.common.regions import SearchRegion
@@ -58,6 +62,7 @@ from octodiff.common.worldmodel_messages import (
     ObjectEvent,
     WorldModelUpdate,
 )
+from octodiff.common.worldmodel_regions import fixed_from_worldmodel
 from octodiff.sim_feeds.camera import Frame, NoiseConfig, PoseErrorConfig, render_sequence
 from octodiff.sim_feeds.scenarios import (
     PairSpec,
@@ -296,6 +301,8 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
                           else SearchRegion.model_validate(list(search_region)))
     out = SituationRun()
     planner = Planner(wm, params)
+    # the racks whose shift the comparator registers: the World Model's as the model map was
+    fixed, groups = parse_fixed(fixed_from_worldmodel(wm.graph))
     live = OccupancyMap(cfg.resolution)
     t0 = time.perf_counter()
     for f in _frames(scene, sensor, cfg, cfg.frames, name or scene.name):
@@ -305,8 +312,12 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
             continue
         t1 = time.perf_counter()
         out.render_s += t1 - t0
-        reports = cluster_changes(compare_maps(model, live, cp), cp, source=ROBOT,
-                                  stamp=f.stamp)
+        cells = compare_maps(model, live, cp)
+        reports = cluster_changes(cells, cp, source=ROBOT, stamp=f.stamp)
+        solids = planner.index().solid_boxes()  # what the comparator looks inside
+        views = view_objects(model, live, {i: solids[i] for i in touched(solids, cells)},
+                             params=cp)
+        shifts = estimate_shifts(model, live, fixed, groups=groups)
         out.cycles += 1
         out.reports_max = max(out.reports_max, len(reports))
         if watch is not None and any(_overlaps(r, *watch) for r in reports):
@@ -315,7 +326,8 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
             on_cycle(f.stamp, reports)
         _record(out, planner.cycle(
             ROBOT, f.stamp, reports, now=f.stamp,
-            robots=robot_boxes(scene, f.stamp, planner.params.robot_trail_seconds)), planner)
+            robots=robot_boxes(scene, f.stamp, planner.params.robot_trail_seconds),
+            views=views, shifts=shifts), planner)
         t0 = time.perf_counter()
         out.compare_s += t0 - t1
     out.render_s += time.perf_counter() - t0
@@ -441,9 +453,10 @@ def _watch_box(pair: PairSpec, exp: Expectation) -> tuple[F64, F64] | None:
 
 def run_situations(sset: ScenarioSet, cfg: SituationConfig, cache_dir: Path,
                    only: Sequence[str] | None = None, progress: ProgressFn | None = None,
-                   on_cycle: Callable[[str, float, list[ChangeReport]], None] | None = None
-                   ) -> list[SituationResult]:
-    """Drive and judge every situation of ``sset`` (or those in ``only``)."""
+                   on_cycle: Callable[[str, float, list[ChangeReport]], None] | None = None,
+                   params: WorldModelParams | None = None) -> list[SituationResult]:
+    """Drive and judge every situation of ``sset`` (or those in ``only``) with the
+    planner's ``params`` (default: the worldmodel service's defaults)."""
     say = progress or (lambda s: None)
     pairs = [p for p in sset.pairs if p.situation is not None]
     known = [p.situation for p in pairs]
@@ -453,7 +466,7 @@ def run_situations(sset: ScenarioSet, cfg: SituationConfig, cache_dir: Path,
             raise ValueError(f"unknown situations: {', '.join(unknown)}; known: "
                              f"{', '.join(str(k) for k in known)}")
         pairs = [p for p in pairs if p.situation in only]
-    wp = WorldModelParams()
+    wp = params or WorldModelParams()
     out: list[SituationResult] = []
     for p in pairs:
         t0 = time.perf_counter()

@@ -13,6 +13,7 @@ import pytest
 from octodiff.common.association import WorldIndex, associate
 from octodiff.common.change_report import ChangeKind, ChangeReport
 from octodiff.common.confirmation import ConfirmationParams, Confirmer
+from octodiff.common.planner import Planner, WorldModelParams
 from octodiff.common.worldmodel import Rejection, WorldModel
 from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
 from octodiff.sim_feeds.world_model import sample_world_model
@@ -120,6 +121,19 @@ def test_returned_robot_and_explained_reports() -> None:
     assert kinds(res.events) == [("robot", "robot-2")]
 
 
+def test_a_thin_slab_next_to_a_rack_part_is_its_surface_a_box_is_not() -> None:
+    lo, hi = box("rack-2/upright-1")
+    # an upright's face seen 7 cm off (calibration, or the rack nudged): a 4 cm slab
+    slab = rep("exceeding", np.array([lo[0] - 0.11, lo[1], lo[2] + 0.2]),
+               np.array([lo[0] - 0.07, hi[1] + 0.03, lo[2] + 0.8]))
+    res = associate([slab], IDX, source="r1", stamp=1.0)
+    assert res.events == [] and res.explained == 1
+    # something 30 cm thick at the same place is new
+    thick = rep("exceeding", np.array([lo[0] - 0.37, lo[1], lo[2] + 0.2]),
+                np.array([lo[0] - 0.07, lo[1] + 0.3, lo[2] + 0.8]))
+    assert len(associate([thick], IDX, source="r1", stamp=1.0).events) == 1
+
+
 def test_rack_nudged_is_one_rack_move() -> None:
     d = np.array([0.04, 0.0, 0.0])
     reports = []
@@ -129,6 +143,27 @@ def test_rack_nudged_is_one_rack_move() -> None:
     ev = run(reports)
     assert kinds(ev) == [("moved", "rack-2")]
     np.testing.assert_allclose(ev[0].delta, d, atol=1e-9)  # type: ignore[arg-type]
+
+
+def test_a_moved_box_s_old_place_is_explained_after_the_move() -> None:
+    # the robots' model maps still show the box where it was: after the World Model took the
+    # move, the same evidence must not move it a second time
+    lo, hi = box(BOX)
+    d = np.array([0.0, 0.12, 0.0])
+    wm = WorldModel(G.copy())
+    planner = Planner(wm, WorldModelParams(min_observations=1, min_seconds=0.0))
+    # the uncovered strip, a little wider than the move (noise): it also overlaps the box's
+    # new place
+    reports = [rep("missing", lo - [0, 0.01, 0], np.array([hi[0], lo[1] + d[1] + 0.05, hi[2]])),
+               rep("exceeding", np.array([lo[0], hi[1], lo[2]]), hi + d)]
+    first = planner.cycle("r1", 1.0, reports, now=1.0)
+    assert [(u.event.kind, u.event.object_id) for u in first.updates if u.event] == [
+        (EventKind.MOVED, BOX)]
+    assert BOX in planner.vacated
+    again = [planner.cycle("r1", 1.0 + i, reports, now=1.0 + i) for i in (1, 2, 3)]
+    assert [u for o in again for u in o.updates] == []
+    # a fresh planner (no memory of the move) would move it again: the memory is the cause
+    assert associate(reports, WorldIndex.of(wm.graph), source="r1", stamp=5.0).events
 
 
 # ---- confirmation ------------------------------------------------------------------------
@@ -173,6 +208,30 @@ def test_a_moving_blob_is_a_person_and_a_still_one_an_obstacle() -> None:
         still += conf.observe("r1", i * 0.5, run([rep("exceeding", p - [0.3, 0.2, 0.0],
                                                       p + [0.3, 0.2, 0.9])]))
     assert [e.kind for e in still] == [EventKind.OBSTACLE]
+
+
+def test_two_clusters_of_one_new_thing_are_written_once() -> None:
+    alo, ahi = box("aisle-south")
+    c = (alo + ahi) / 2
+    # centres 0.6 m apart (two tracks), boxes 0.1 m apart (one trolley)
+    a = rep("exceeding", c + [-0.8, -0.2, 0.0], c + [-0.1, 0.2, 0.9])
+    b = rep("exceeding", c + [0.0, -0.2, 0.0], c + [0.3, 0.2, 0.9])
+    far = rep("exceeding", c + [1.5, -0.2, 0.0], c + [1.8, 0.2, 0.9])
+    conf = Confirmer(ConfirmationParams(min_observations=1, min_seconds=0.0))
+    out = conf.observe("r1", 1.0, run([a, b, far]))
+    xs = sorted(round(e.center[0] - c[0], 2) for e in out)
+    assert len(xs) == 2 and xs[1] == 1.65 and xs[0] in (-0.45, 0.15)  # a or b, and far
+    assert conf.same_thing == 1
+    # once the first is in the World Model, the other part's report is more of it
+    wm = WorldModel(G.copy())
+    planner = Planner(wm, WorldModelParams(min_observations=1, min_seconds=0.0))
+    first = planner.cycle("r1", 1.0, [a], now=1.0)
+    assert [u.event.kind for u in first.updates if u.event] == [EventKind.OBSTACLE]
+    assert planner.cycle("r1", 2.0, [a, b], now=2.0).updates == []
+    # with no gap allowed both are written
+    conf = Confirmer(ConfirmationParams(min_observations=1, min_seconds=0.0,
+                                        same_thing_gap=0.0))
+    assert len(conf.observe("r1", 1.0, run([a, b, far]))) == 3
 
 
 def test_robots_must_agree() -> None:

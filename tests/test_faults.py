@@ -15,14 +15,13 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import yaml
 import zenoh
-from netutil import free_port, stop
+from netutil import free_port, stop, wait_for
 
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_messages import ChangeReports, InconsistentCellsMessage
@@ -66,16 +65,6 @@ def box_missing_cells(oid: str, stamp: float) -> InconsistentCellsMessage:
         box_max=lo + RES, kind=np.ones(n, np.int8), confidence=np.full(n, 0.9, np.float32),
         ratio=np.ones(n, np.float32), region=np.full(n, -1, np.int32),
         volume=np.full(n, RES ** 3), cells=np.ones(n, np.int64))
-
-
-def wait_for(pred: Callable[[], Any], timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.05)
-    raise AssertionError(f"{what}: not within {timeout} s")
 
 
 def revision(s: zenoh.Session, fleet: str) -> int:

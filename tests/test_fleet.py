@@ -14,14 +14,12 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable, Sequence
 from functools import partial
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import zenoh
-from netutil import free_port
+from netutil import alive, free_port, wait_for
 
 from octodiff.common.change_messages import InconsistentCellsMessage
 from octodiff.common.codec import ZENOH_ENCODING, decode, encode
@@ -41,20 +39,6 @@ WATCHDOG_SECONDS = 60  # see conftest._watchdog
 
 
 
-def wait_for(pred: Callable[[], Any], timeout: float, what: str,
-             procs: Sequence[subprocess.Popen[bytes]] = ()) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        for p in procs:
-            assert p.poll() is None, f"{p.args!r} ended with {p.returncode}"
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what}: not within {timeout} s")
-        time.sleep(0.05)
-
-
 def box_cells(stamp: float, source: str) -> InconsistentCellsMessage:
     idx = np.stack(np.meshgrid(*(np.arange(n) for n in BOX_CELLS), indexing="ij"),
                    -1).reshape(-1, 3)
@@ -66,10 +50,6 @@ def box_cells(stamp: float, source: str) -> InconsistentCellsMessage:
         confidence=np.full(n, 0.9, np.float32), ratio=np.ones(n, np.float32),
         region=np.full(n, -1, np.int32), volume=np.full(n, RES ** 3),
         cells=np.ones(n, np.int64))
-
-
-def alive(s: zenoh.Session, key: str) -> bool:
-    return any(r.ok is not None for r in s.liveliness().get(key, timeout=0.5))
 
 
 def state(s: zenoh.Session, fleet: str) -> WorldModelState | None:
@@ -102,10 +82,11 @@ def test_fleet_of_processes_through_a_router() -> None:
                     [str(OCTODIFF), "run", "clusterer", "--robot", r, *net],
                     stdout=subprocess.DEVNULL, stderr=subprocess.PIPE))
             wk = WorldModelKeys(fleet)
-            wait_for(lambda: alive(hub, wk.alive("worldmodel")), 20, "worldmodel alive", procs)
+            wait_for(lambda: alive(hub, wk.alive("worldmodel")), 20, "worldmodel alive",
+                     procs=procs)
             for r in robots:
                 key = RobotKeys(fleet, r).alive("clusterer")
-                wait_for(partial(alive, hub, key), 20, f"clusterer {r} alive", procs)
+                wait_for(partial(alive, hub, key), 20, f"clusterer {r} alive", procs=procs)
             st0 = state(hub, fleet)
             assert st0 is not None and st0.revision == 0 and st0.nodes == ()
 
@@ -128,7 +109,7 @@ def test_fleet_of_processes_through_a_router() -> None:
                 st = state(hub, fleet)
                 return st if st is not None and st.revision >= 1 else None
 
-            st = wait_for(published_and_merged, 15, "worldmodel revision >= 1", procs)
+            st = wait_for(published_and_merged, 15, "worldmodel revision >= 1", procs=procs)
             assert st.revision == 1 and len(st.nodes) == 1, st
             obj = st.nodes[0]
             assert obj.name == "obstacle" and obj.state == "present" and obj.source == "a"

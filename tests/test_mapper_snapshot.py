@@ -11,14 +11,14 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import zenoh
-from netutil import free_port
+from netutil import free_port, wait_for
 from pydantic import ValidationError
 
 from octodiff.common.camera import Intrinsics
@@ -61,17 +61,6 @@ def scans() -> list[PosedDepth]:
                                      pose_error=PoseErrorConfig.none(), keep_render=False)]
 
 
-def wait_for(pred: Callable[[], Any], timeout: float = 20.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"condition not met within {timeout} s")
-        time.sleep(0.02)
-
-
 def alive(s: zenoh.Session, rk: RobotKeys) -> bool:
     return any(r.ok is not None for r in s.liveliness().get(rk.alive("mapper"), timeout=0.5))
 
@@ -105,14 +94,14 @@ def test_restart_from_snapshot_gives_the_same_map(hub: tuple[zenoh.Session, str]
     settings = MapperSettings(**common, snapshot_file=snap, snapshot_period=0.2)
     first = MapperService(settings)
     with ServiceThread(first):
-        wait_for(lambda: alive(s, rk))
+        wait_for(lambda: alive(s, rk), 20)
         feed(s, rk, scans[:5])
-        wait_for(lambda: first.status().metrics.get("scans") == 5)
+        wait_for(lambda: first.status().metrics.get("scans") == 5, 20)
         # the periodic snapshot catches up with the live map while it runs
-        wait_for(lambda: snap.exists() and read_snapshot(snap)[1] == 5)
+        wait_for(lambda: snap.exists() and read_snapshot(snap)[1] == 5, 20)
         periodic = first.status().metrics["snapshots"]
         feed(s, rk, scans[5:])
-        wait_for(lambda: first.status().metrics.get("scans") == len(scans))
+        wait_for(lambda: first.status().metrics.get("scans") == len(scans), 20)
         before = full_map(s, rk)
     # the clean stop wrote the last state
     m, n, stamp = read_snapshot(snap)
@@ -124,12 +113,12 @@ def test_restart_from_snapshot_gives_the_same_map(hub: tuple[zenoh.Session, str]
 
     second = MapperService(settings)
     with ServiceThread(second):
-        wait_for(lambda: alive(s, rk))
+        wait_for(lambda: alive(s, rk), 20)
         after = full_map(s, rk)
         assert_same_leaves(second.map, first.map)
         # it goes on from there: one more scan lands on top of the restored map
         feed(s, rk, scans[:1])
-        wait_for(lambda: second.status().metrics.get("scans") == len(scans) + 1)
+        wait_for(lambda: second.status().metrics.get("scans") == len(scans) + 1, 20)
     assert after.bt == before.bt and after.leaves == before.leaves > 1000
     assert after.scans == before.scans == len(scans) and after.stamp == before.stamp
     assert read_snapshot(snap)[1] == len(scans) + 1
@@ -163,7 +152,7 @@ def test_corrupt_or_mismatched_snapshot_is_moved_aside(hub: tuple[zenoh.Session,
         mapper = MapperService(MapperSettings(**common, snapshot_file=snap))
         with caplog.at_level(logging.ERROR, logger="octodiff.services.mapper"), \
                 ServiceThread(mapper):
-            wait_for(lambda: alive(s, rk))
+            wait_for(lambda: alive(s, rk), 20)
             empty = full_map(s, rk)
             assert mapper.status().handler_errors == 0
         assert empty.leaves == 0 and empty.scans == 0, what  # started empty
@@ -221,7 +210,7 @@ def test_sigkill_mid_run_leaves_old_or_new_snapshot(hub: tuple[zenoh.Session, st
             assert start.scans == last_scans, round_  # started from the last snapshot
             assert not list(tmp_path.glob(".r1.ot.tmp-*"))  # the torn temp file: removed
             feed(s, rk, scans)
-            wait_for(lambda n=last_scans: snap.exists() and read_snapshot(snap)[1] > n)
+            wait_for(lambda n=last_scans: snap.exists() and read_snapshot(snap)[1] > n, 20)
             before = read_snapshot(snap)[1]
             feed(s, rk, scans[:4])  # still changing while it dies
             if round_ == 0:
@@ -237,5 +226,5 @@ def test_sigkill_mid_run_leaves_old_or_new_snapshot(hub: tuple[zenoh.Session, st
         assert len(m.leaves()) > 1000
         if round_ == 0:  # killed mid-write: its temp file stayed, the snapshot did not change
             assert list(tmp_path.glob(".r1.ot.tmp-*")) or n > before, round_
-        wait_for(lambda: not alive(s, rk))
+        wait_for(lambda: not alive(s, rk), 20)
         last_scans = n

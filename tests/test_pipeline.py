@@ -4,15 +4,14 @@ ingest, mapper (deltas + map/full), comparator + clusterer on a known pair."""
 from __future__ import annotations
 
 import queue
-import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from typing import Any
 
 import numpy as np
 import pytest
 import zenoh
-from netutil import free_port
+from netutil import free_port, wait_alive, wait_for
 
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_messages import ChangeReports, InconsistentCellsMessage
@@ -55,26 +54,6 @@ def common(hub: tuple[zenoh.Session, str]) -> dict[str, Any]:
                 connect=[hub[1]], multicast_scouting=False)
 
 
-def wait_for(pred: Callable[[], Any], timeout: float = 10.0) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"condition not met within {timeout} s")
-        time.sleep(0.02)
-
-
-def wait_alive(s: zenoh.Session, *services: Any) -> None:
-    """Until ``s`` sees each service's liveliness token (declared after its subscribers, so
-    those have reached ``s`` too)."""
-    for svc in services:
-        key = svc.keys.alive(svc.instance_name)
-        wait_for(lambda k=key: any(r.ok is not None for r in s.liveliness().get(k, timeout=0.5)),
-                 10)
-
-
 def collect(s: zenoh.Session, key: str) -> tuple[queue.Queue[bytes], Any]:
     q: queue.Queue[bytes] = queue.Queue()
     sub = s.declare_subscriber(key, lambda smp: q.put(smp.payload.to_bytes()))
@@ -115,7 +94,7 @@ def test_ingest_poses_frames_and_skips_unknown(hub: tuple[zenoh.Session, str],
     # frames here are seconds apart (a sparse sweep): keep the whole run of TF history
     svc = IngestService(IngestSettings(**common, pending_timeout=0.3, tf_cache=200.0))
     with ServiceThread(svc):
-        wait_alive(s, svc)
+        wait_alive(s, svc, timeout=10)
         publish_frames(s, rk, traj, fs)
         got = [decode(q.get(timeout=10), PosedDepth) for _ in fs]
         # a frame from a sensor with no transform: parked, then counted and skipped
@@ -158,7 +137,7 @@ def test_mapper_deltas_rebuild_the_map_and_full_snapshot(hub: tuple[zenoh.Sessio
     mapper = MapperService(MapperSettings(**common, resolution=0.05, delta_period=0.1))
     replica = MapReplica()
     with ServiceThread(mapper), ServiceThread(ingest):
-        wait_alive(s, mapper, ingest)
+        wait_alive(s, mapper, ingest, timeout=10)
 
         def drained(n: int) -> bool:
             while not q.empty():
@@ -219,12 +198,12 @@ def test_comparator_and_clusterer_find_an_added_box(hub: tuple[zenoh.Session, st
     clus = ClustererService(ClustererService.Settings(**common, params=params))
     q, sub = collect(s, rk.changes)
     with ServiceThread(clus), ServiceThread(comp):
-        wait_alive(s, clus, comp)
+        wait_alive(s, clus, comp, timeout=10)
         s.put(rk.map_delta, b"\x93not a message", encoding=ENC)  # malformed: dropped
         s.put(rk.cells, b"\xc1", encoding=ENC)
         s.put(rk.map_delta, encode(delta), encoding=ENC)
         rep = decode(q.get(timeout=15), ChangeReports)
-        wait_for(lambda: comp.status().decode_errors == 1 and clus.status().decode_errors == 1)
+        wait_for(lambda: comp.status().decode_errors == 1 and clus.status().decode_errors == 1, 10)
         assert comp.status().handler_errors == 0 and clus.status().handler_errors == 0
     sub.undeclare()
     assert rep.scans == 16 and rep.map_seq == 1 and rep.source == "r1"
@@ -258,7 +237,7 @@ def test_mapper_and_comparator_work_on_each_update_within_their_rate_caps(
               congestion_control=zenoh.CongestionControl.BLOCK)
 
     with ServiceThread(comp), ServiceThread(mapper):
-        wait_alive(s, comp, mapper)
+        wait_alive(s, comp, mapper, timeout=10)
         put(scans[0])
         d1 = decode(deltas.get(timeout=20), MapDelta)
         c1 = decode(cells.get(timeout=20), InconsistentCellsMessage)

@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import pytest
 import zenoh
-from netutil import free_port
+from netutil import free_port, wait_alive
 from typer.testing import CliRunner
 
 from octodiff.cli.main import app
@@ -140,6 +140,30 @@ def test_bad_files_and_ids(tmp_path: Path) -> None:
     assert f.read_bytes() == before
 
 
+@pytest.mark.parametrize("command", [
+    ["add", "--id", "b", "--state", "free", "--box", "0,0,0,1,1,1"],
+    ["remove", "--id", "a"],
+    ["from-worldmodel", "--worldmodel", "wm.json"],
+])
+def test_every_edit_has_the_live_options_and_checks_them_first(tmp_path: Path,
+                                                               command: list[str]) -> None:
+    name, *args = command
+    f = tmp_path / "regions.yaml"
+    RegionModel(regions=[region_from_box("a", "0,0,0,1,1,1", "free")]).save(f)
+    before = f.read_bytes()
+    r = regions_cmd(name, "--help")
+    assert r.exit_code == 0
+    for option in ("--robot", "--fleet", "--comparator", "--zenoh-config", "--mode",
+                   "--connect", "--no-multicast", "--timeout"):
+        assert option in r.output, (name, option)
+    # a live option without --robot: refused before the edit (wm.json does not even exist)
+    r = regions_cmd(name, str(f), *args, "--connect", "tcp/127.0.0.1:7447", "--timeout", "1")
+    assert r.exit_code == 2 and "--fleet / --connect need --robot" in r.output, r.output
+    assert f.read_bytes() == before
+    r = regions_cmd(name, str(f), *args, "--timeout", "soon")
+    assert r.exit_code == 2 and "Invalid value for '--timeout'" in r.output  # typed float
+
+
 # ---- a running comparator -------------------------------------------------------------------
 
 
@@ -148,24 +172,6 @@ def hub() -> Iterator[tuple[zenoh.Session, str]]:
     ep = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(zenoh_config(mode="peer", multicast_scouting=False, listen=[ep])) as s:
         yield s, ep
-
-
-def wait_for(pred: Callable[[], Any], timeout: float = 15.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not met within {timeout} s")
-        time.sleep(0.05)
-
-
-def wait_alive(s: zenoh.Session, *services: Any) -> None:
-    for svc in services:
-        key = svc.keys.alive(svc.instance_name)
-        wait_for(lambda k=key: any(r.ok is not None for r in s.liveliness().get(k, timeout=0.5)),
-                 15, f"{key} alive")
 
 
 def test_runtime_regions_reach_a_running_comparator(hub: tuple[zenoh.Session, str],

@@ -12,14 +12,13 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import pytest
 import yaml
 import zenoh
-from netutil import free_port
+from netutil import free_port, wait_for
 from typer.testing import CliRunner
 
 from octodiff.cli.main import app
@@ -43,16 +42,35 @@ REPO = Path(__file__).resolve().parents[1]
 WATCHDOG_SECONDS = 40  # see conftest._watchdog
 
 
+# ---- netutil.wait_for, which every test on real sessions and processes waits with ----------
 
-def wait_for(pred: Callable[[], Any], timeout: float = 10.0, every: float = 0.05) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"condition not met within {timeout} s")
-        time.sleep(every)
+
+def test_wait_for_returns_the_first_truthy_value() -> None:
+    answers = iter([None, 0, "", {"revision": 3}])
+    assert wait_for(lambda: next(answers), 5, "a state") == {"revision": 3}
+
+
+def test_wait_for_names_what_it_waited_for() -> None:
+    calls = [0]
+
+    def never() -> bool:
+        calls[0] += 1
+        return False
+
+    with pytest.raises(AssertionError, match=r"^the planner up not met within 0.1 s$"):
+        wait_for(never, 0.1, "the planner up")
+    assert calls[0] >= 2  # tried again at the deadline, not only once at the start
+    with pytest.raises(ValueError, match="timeout must be > 0 s, got 0"):
+        wait_for(never, 0, "anything")
+
+
+def test_wait_for_stops_at_once_when_a_watched_process_ended() -> None:
+    p = subprocess.Popen([sys.executable, "-c", "raise SystemExit(3)"])
+    p.wait(10)
+    # a wait that ignored the ended process would sit out the 20 s and fail on "not met"
+    with pytest.raises(AssertionError, match=r"ended with 3"):
+        wait_for(lambda: False, 20, "a service", procs=[p])
+    assert wait_for(lambda: "up", 20, "a service", procs=[p]) == "up"  # its answer first
 
 
 def client_config(ep: str) -> zenoh.Config:
@@ -117,7 +135,7 @@ def test_octodiff_run_echo_through_a_router() -> None:
             stdout=subprocess.PIPE, stderr=subprocess.PIPE)
         try:
             with zenoh.open(client_config(ep)) as c:  # client -> router -> echo client
-                wait_for(lambda: is_alive(router, fleet) or p.poll() is not None)
+                wait_for(lambda: is_alive(router, fleet) or p.poll() is not None, 10)
                 assert p.poll() is None, p.communicate(timeout=5)
                 got = echo_round_trip(c, fleet, "hi")
                 assert got.text == "via router: hi"
@@ -198,12 +216,12 @@ def test_up_restarts_a_killed_service_and_stops_all(tmp_path: Path) -> None:
     try:
         with zenoh.open(zenoh_config(mode="client", connect=[ep], multicast_scouting=False,
                                      overrides={"connect/timeout_ms": 10000})) as c:
-            st1 = wait_for(lambda: echo_status(c, fleet) or p.poll() is not None)
+            st1 = wait_for(lambda: echo_status(c, fleet) or p.poll() is not None, 10)
             assert p.poll() is None
             assert echo_round_trip(c, fleet, "a").text == "up:a"
             os.kill(st1.pid, signal.SIGKILL)
             st2 = wait_for(lambda: (x := echo_status(c, fleet)) is not None and
-                           x.pid != st1.pid and x)
+                           x.pid != st1.pid and x, 10)
             assert st2.received == 0  # a new process
             assert echo_round_trip(c, fleet, "b").text == "up:b"
             assert stop_process(p, timeout=10.0) == 0

@@ -80,7 +80,7 @@ def drain(sub: Any) -> list[tuple[str, bytes]]:
     return out
 
 
-def wait_for(sub: Any, n: int) -> list[tuple[str, bytes]]:
+def wait_samples(sub: Any, n: int) -> list[tuple[str, bytes]]:
     """At least ``n`` samples from ``sub`` (fewer only if WAIT runs out)."""
     got: list[tuple[str, bytes]] = []
     deadline = time.monotonic() + WAIT
@@ -247,7 +247,7 @@ def test_robot_publishes_under_its_prefix_and_planner_receives(fleet: Fleet) -> 
     try:
         fleet.sync(S.PLANNER, "r1")
         fleet["r1"].put(R1.changes, b"r1-changes")
-        assert wait_for(sub, 1) == [(R1.changes, b"r1-changes")]
+        assert wait_samples(sub, 1) == [(R1.changes, b"r1-changes")]
     finally:
         sub.undeclare()
 
@@ -267,7 +267,7 @@ def test_robot_cannot_publish_under_another_robots_prefix(fleet: Fleet) -> None:
         assert drain(r2_sub) == []
         # r2 itself publishes there fine.
         fleet["r2"].put(R2.changes, b"r2-own")
-        assert wait_for(sub, 1) == [(R2.changes, b"r2-own")]
+        assert wait_samples(sub, 1) == [(R2.changes, b"r2-own")]
     finally:
         sub.undeclare()
         r2_sub.undeclare()
@@ -304,7 +304,7 @@ def test_planner_writes_worldmodel_and_robots_receive(fleet: Fleet) -> None:
         fleet.sync("r1", "r2")
         fleet[S.PLANNER].put(WM.delta, b"delta-1")
         for r in ROBOTS:
-            assert wait_for(subs[r], 1) == [(WM.delta, b"delta-1")], r
+            assert wait_samples(subs[r], 1) == [(WM.delta, b"delta-1")], r
             assert replies(fleet[r], WM.state) == [b"state-from-planner"]
         assert tokens(fleet["r2"], alive_selector(FLEET, "worldmodel")) == \
             [WM.alive("worldmodel")]
@@ -339,7 +339,7 @@ def test_planner_sets_robot_params_but_not_robot_data(fleet: Fleet) -> None:
         fleet.sync(S.PLANNER, "r1")
         fleet[S.PLANNER].put(R1.changes, b"planner-forged")
         fleet[S.PLANNER].put(R1.params("mapper"), b'{"max_range": 3.0}')
-        assert wait_for(sub, 1) == [(R1.params("mapper"), b'{"max_range": 3.0}')]
+        assert wait_samples(sub, 1) == [(R1.params("mapper"), b'{"max_range": 3.0}')]
         fleet.sync(S.PLANNER, "r1")
         assert drain(sub) == []
     finally:
@@ -375,7 +375,7 @@ def test_a_robot_service_runs_under_the_acl(fleet: Fleet) -> None:
             time.sleep(0.05)
         fleet["r1"].put(svc.resolve_key("echo/in"), encode(EchoText(text="hi")),
                         encoding=zenoh.Encoding(ZENOH_ENCODING))
-        got = wait_for(out, 1)
+        got = wait_samples(out, 1)
         assert [decode(b, EchoText).text for _, b in got] == ["> hi"]
     out.undeclare()
 

@@ -11,14 +11,14 @@ import queue
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import msgpack
 import pytest
 import zenoh
-from netutil import free_port
+from netutil import free_port, wait_for
 from typer.testing import CliRunner
 
 from octodiff.cli.main import app
@@ -68,17 +68,6 @@ def settings(ep: str, fleet: str, **kw: Any) -> EchoSettings:
                                 multicast_scouting=False, max_message_bytes=LIMIT)
     base.update(kw)
     return EchoSettings(**base)
-
-
-def wait_for(pred: Callable[[], Any], timeout: float = 5.0, every: float = 0.02) -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"condition not met within {timeout} s")
-        time.sleep(every)
 
 
 def alive_keys(s: zenoh.Session, fleet: str) -> set[str]:
@@ -139,7 +128,7 @@ def echo(hub: tuple[zenoh.Session, str], fleet: str
     out = Collector(s, f"octodiff/{fleet}/r1/echo/out")
     t = ServiceThread(svc).start(ready_timeout=10)
     try:
-        wait_for(lambda: svc.keys.alive("echo") in alive_keys(s, fleet))
+        wait_for(lambda: svc.keys.alive("echo") in alive_keys(s, fleet), 5)
         yield svc, s, out
     finally:
         assert t.stop(timeout=5.0), "service thread did not end"
@@ -168,7 +157,7 @@ def test_echo_round_trip_and_counters(echo: tuple[EchoService, zenoh.Session, Co
     for m in sent:
         put(s, inp, encode(m))
     assert out.take(5) == sent  # decoded equal, in order
-    st = wait_for(lambda: (x := one_status(s, svc)).keys[0].handled == 5 and x)
+    st = wait_for(lambda: (x := one_status(s, svc)).keys[0].handled == 5 and x, 5)
     assert (st.fleet, st.scope, st.service, st.kind, st.state) == (
         svc.settings.fleet, "r1", "echo", "echo", "running")
     assert st.pid == os.getpid() and st.uptime >= 0
@@ -202,7 +191,7 @@ def test_malformed_payloads_counted_and_dropped(
         put(s, inp, b)
     put(s, inp, encode(EchoText(text="still alive", seq=7)))
     assert out.take(1) == [EchoText(text="still alive", seq=7)]
-    st = wait_for(lambda: (x := one_status(s, svc)).keys[0].handled == 1 and x)
+    st = wait_for(lambda: (x := one_status(s, svc)).keys[0].handled == 1 and x, 5)
     k = {c.key: c for c in st.keys}[inp]
     assert (k.received, k.decode_errors, k.handled, k.handler_errors) == (len(bad) + 1,
                                                                          len(bad), 1, 0)
@@ -228,11 +217,11 @@ def test_handler_error_counted_and_service_keeps_going(
     svc = _FlakyEcho(settings(ep, fleet))
     out = Collector(s, f"octodiff/{fleet}/r1/echo/out")
     with ServiceThread(svc):
-        wait_for(lambda: svc.keys.alive("echo") in alive_keys(s, fleet))
+        wait_for(lambda: svc.keys.alive("echo") in alive_keys(s, fleet), 5)
         put(s, svc.resolve_key("echo/in"), encode(EchoText(text="boom")))
         put(s, svc.resolve_key("echo/in"), encode(EchoText(text="ok", seq=2)))
         assert out.take(1)[0].seq == 2
-        st = wait_for(lambda: (x := one_status(s, svc)).keys[0].handled == 1 and x)
+        st = wait_for(lambda: (x := one_status(s, svc)).keys[0].handled == 1 and x, 5)
         assert st.handler_errors == 1 and st.published == 1
         assert "RuntimeError: boom" in (st.keys[0].last_error or "")
     out.close()
@@ -255,14 +244,14 @@ def test_full_queue_drops_oldest_and_status_answers_while_busy(
     svc = _SlowEcho(settings(ep, fleet, queue_size=2))
     out = Collector(s, f"octodiff/{fleet}/r1/echo/out")
     with ServiceThread(svc):
-        wait_for(lambda: svc.keys.alive("echo") in alive_keys(s, fleet))
+        wait_for(lambda: svc.keys.alive("echo") in alive_keys(s, fleet), 5)
         inp = svc.resolve_key("echo/in")
         put(s, inp, encode(EchoText(text="first", seq=0)))
         assert svc.entered.wait(3.0)  # the handler is now blocked on message 0
         for i in range(1, 5):
             put(s, inp, encode(EchoText(text=f"m{i}", seq=i)))
         # the status queryable answers from the Zenoh thread while the handler blocks
-        st = wait_for(lambda: (x := one_status(s, svc)).received == 5 and x)
+        st = wait_for(lambda: (x := one_status(s, svc)).received == 5 and x, 5)
         assert st.dropped == 2 and st.keys[0].queued == 2
         svc.gate.set()
         assert [m.seq for m in out.take(3)] == [0, 3, 4]  # 1 and 2 were the oldest
@@ -279,7 +268,7 @@ def test_live_params_put_and_cli(echo: tuple[EchoService, zenoh.Session, Collect
 
     # what `octodiff param set` does: a ParamUpdate put on params/<service>
     put(s, pkey, encode(ParamUpdate(values={"prefix": ">> "}, request_id="r1")))
-    ps = wait_for(lambda: (x := param_state(s, pkey)).last_request_id == "r1" and x)
+    ps = wait_for(lambda: (x := param_state(s, pkey)).last_request_id == "r1" and x, 5)
     assert ps.last_ok and ps.revision == 1 and ps.values["prefix"] == ">> "
     put(s, inp, encode(EchoText(text="a")))
     assert out.take(1)[0].text == ">> a"
@@ -287,21 +276,21 @@ def test_live_params_put_and_cli(echo: tuple[EchoService, zenoh.Session, Collect
     # invalid values: rejected, counted, old values kept (all or nothing)
     put(s, pkey, encode(ParamUpdate(values={"prefix": "x", "enabled": "maybe"},
                                     request_id="r2")))
-    ps = wait_for(lambda: (x := param_state(s, pkey)).last_request_id == "r2" and x)
+    ps = wait_for(lambda: (x := param_state(s, pkey)).last_request_id == "r2" and x, 5)
     assert ps.last_ok is False and "enabled" in (ps.last_error or "")
     assert ps.values == {"prefix": ">> ", "enabled": True} and ps.rejected == 1
     put(s, pkey, encode(ParamUpdate(values={"nope": 1}, request_id="r3")))
-    ps = wait_for(lambda: (x := param_state(s, pkey)).last_request_id == "r3" and x)
+    ps = wait_for(lambda: (x := param_state(s, pkey)).last_request_id == "r3" and x, 5)
     assert ps.last_ok is False and "unknown parameter" in (ps.last_error or "")
     put(s, pkey, b"\xc1 not msgpack")
-    wait_for(lambda: param_state(s, pkey).rejected == 3)
+    wait_for(lambda: param_state(s, pkey).rejected == 3, 5)
     assert svc.params == EchoParams(prefix=">> ", enabled=True)
     put(s, inp, encode(EchoText(text="b")))
     assert out.take(1)[0].text == ">> b"
 
     # a JSON object works too
     put(s, pkey, json.dumps({"enabled": False}).encode(), "application/json")
-    wait_for(lambda: param_state(s, pkey).revision == 2)
+    wait_for(lambda: param_state(s, pkey).revision == 2, 5)
     put(s, inp, encode(EchoText(text="c")))
     assert out.nothing(0.3)
 
@@ -334,7 +323,7 @@ def test_liveliness_and_clean_stop(hub: tuple[zenoh.Session, str], fleet: str) -
     svc = EchoService(settings(ep, fleet))
     t = ServiceThread(svc).start()
     token = svc.keys.alive("echo")
-    wait_for(lambda: token in alive_keys(s, fleet))
+    wait_for(lambda: token in alive_keys(s, fleet), 5)
     t0 = time.monotonic()
     assert t.stop(timeout=1.0), "the service thread must end within a second"
     assert time.monotonic() - t0 < 1.0
@@ -352,7 +341,7 @@ def test_two_instances_share_a_scope(hub: tuple[zenoh.Session, str], fleet: str)
                              params={"prefix": "2:"}))
     out2 = Collector(s, f"octodiff/{fleet}/r1/echo/out2")
     with ServiceThread(a), ServiceThread(b):
-        wait_for(lambda: {a.keys.alive("echo"), b.keys.alive("echo2")} <= alive_keys(s, fleet))
+        wait_for(lambda: {a.keys.alive("echo"), b.keys.alive("echo2")} <= alive_keys(s, fleet), 5)
         assert sorted(x.service for x in statuses(s, f"octodiff/{fleet}/*/status")) == [
             "echo", "echo2"]
         put(s, b.resolve_key("echo/in2"), encode(EchoText(text="x")))
@@ -370,7 +359,7 @@ def test_run_many_shares_one_session(hub: tuple[zenoh.Session, str], fleet: str)
                           daemon=True)
     th.start()
     try:
-        wait_for(lambda: {a.keys.alive("echo"), b.keys.alive("echo")} <= alive_keys(s, fleet))
+        wait_for(lambda: {a.keys.alive("echo"), b.keys.alive("echo")} <= alive_keys(s, fleet), 5)
         assert a.session is b.session
         out = Collector(s, f"octodiff/{fleet}/r2/echo/out")
         put(s, f"octodiff/{fleet}/r2/echo/in", encode(EchoText(text="two")))

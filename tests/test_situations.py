@@ -176,11 +176,33 @@ def _missing(volume: float, confidence: float) -> ObjectEvent:
                        size=(0.4, 0.6, 0.2), volume=volume, confidence=confidence)
 
 
-def test_repeated_or_fading_weak_evidence_is_no_new_observation() -> None:
+def _obstacle(volume: float, confidence: float) -> ObjectEvent:
+    return ObjectEvent(kind=EventKind.OBSTACLE, name="obstacle", center=(1, 2, 0),
+                       size=(0.3, 0.3, 0.6), volume=volume, confidence=confidence)
+
+
+def test_repeated_evidence_of_a_known_object_counts_of_a_new_thing_not() -> None:
     p = ConfirmationParams(min_observations=3, min_seconds=1.0)
+    # a box seen gone in one glimpse, its place not looked at again: the same report every
+    # cycle; confirmed once it persisted (nothing contradicted it)
+    c = Confirmer(p)
+    out = [c.observe("r1", t, [_missing(0.003, 0.3)]) for t in range(4)]
+    assert [len(o) for o in out] == [0, 0, 1, 0]
+    # the same for a new thing is the trail of something that moved on: never confirmed
+    c = Confirmer(p)
+    assert all(c.observe("r1", t, [_obstacle(0.01, 0.3)]) == [] for t in range(10))
+
+
+def test_repeated_or_fading_weak_evidence_is_no_new_observation() -> None:
+    p = ConfirmationParams(min_observations=3, min_seconds=1.0,
+                           repeats_count_for_objects=False)
     # the same weak report, cycle after cycle (a map region nobody looked at again)
     c = Confirmer(p)
     assert all(c.observe("r1", t, [_missing(0.003, 0.3)]) == [] for t in range(10))
+    # fading evidence never counts, even where repeats do
+    c = Confirmer(p.model_copy(update={"repeats_count_for_objects": True}))
+    assert all(c.observe("r1", t, [_missing(0.003 - 0.0002 * t, 0.3)]) == []
+               for t in range(10))
     # a report that fades (its cells cleared by new rays) confirms nothing either
     c = Confirmer(p)
     assert all(c.observe("r1", t, [_missing(0.003 - 0.0002 * t, 0.3)]) == []

@@ -11,7 +11,6 @@ import queue
 import signal
 import subprocess
 import sys
-import time
 import urllib.request
 import uuid
 from collections.abc import Callable, Iterator
@@ -22,7 +21,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 import zenoh
-from netutil import free_port
+from netutil import alive, free_port, wait_alive, wait_for
 from rerun.chunk import ChunkStore, RrdReader
 
 from octodiff.cli.view_cmd import rerun_executable, viewer_command
@@ -67,24 +66,6 @@ def hub() -> Iterator[tuple[zenoh.Session, str]]:
 def common(hub: tuple[zenoh.Session, str]) -> dict[str, Any]:
     return dict(fleet="t" + uuid.uuid4().hex[:10], robot="r1", zenoh_mode="peer",
                 connect=[hub[1]], multicast_scouting=False)
-
-
-def wait_for(pred: Callable[[], Any], timeout: float = 15.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not met within {timeout} s")
-        time.sleep(0.05)
-
-
-def wait_alive(s: zenoh.Session, *services: Any) -> None:
-    for svc in services:
-        key = svc.keys.alive(svc.instance_name)
-        wait_for(lambda k=key: any(r.ok is not None for r in s.liveliness().get(k, timeout=0.5)),
-                 15, f"{key} alive")
 
 
 def store_of(path: Path) -> ChunkStore:
@@ -285,9 +266,7 @@ def test_serve_grpc_and_web_viewer(hub: tuple[zenoh.Session, str], common: dict[
                           "--set", f"rerun_web_port={web}", "--log-level", "WARNING"],
                          env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        alive = rk.alive("viz")
-        wait_for(lambda: any(r.ok is not None for r in s.liveliness().get(alive, timeout=0.5)),
-                 60, "viz alive")
+        wait_for(lambda: alive(s, rk.alive("viz")), 60, "viz alive")
         msg = ChangeReports(stamp=3.0, source="r1", changes=(
             report("exceeding", (0.0, 0.0, 0.0), (0.2, 0.2, 0.2)),
             report("exceeding", (1.0, 0.0, 0.0), (1.1, 0.1, 0.1)),

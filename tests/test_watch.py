@@ -11,7 +11,7 @@ import subprocess
 import sys
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -51,17 +51,6 @@ def hub() -> Iterator[tuple[zenoh.Session, str]]:
     ep = f"tcp/127.0.0.1:{free_port()}"
     with zenoh.open(zenoh_config(mode="peer", multicast_scouting=False, listen=[ep])) as s:
         yield s, ep
-
-
-def wait_for(pred: Callable[[], Any], timeout: float = 15.0, what: str = "condition") -> Any:
-    deadline = time.monotonic() + timeout
-    while True:
-        v = pred()
-        if v:
-            return v
-        if time.monotonic() > deadline:
-            raise AssertionError(f"{what} not met within {timeout} s")
-        time.sleep(0.05)
 
 
 def wall_delta() -> Any:

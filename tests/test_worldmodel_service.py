@@ -9,14 +9,14 @@ import sys
 import threading
 import time
 import uuid
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 import zenoh
-from netutil import free_port, stop
+from netutil import free_port, stop, wait_for
 
 from octodiff.common.change_messages import ChangeReports
 from octodiff.common.change_report import ChangeKind, ChangeReport
@@ -50,16 +50,6 @@ def missing_report(oid: str) -> ChangeReport:
     return ChangeReport(kind=ChangeKind.MISSING, center=tuple((lo + hi) / 2),
                         volume=float(np.prod(hi - lo)), bbox_min=tuple(lo), bbox_max=tuple(hi),
                         cells=20, confidence=0.9)
-
-
-def wait_for(pred: Callable[[], Any], timeout: float, what: str) -> Any:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        v = pred()
-        if v:
-            return v
-        time.sleep(0.02)
-    raise AssertionError(f"{what}: not within {timeout} s")
 
 
 def peer(ep: str, listen: bool = False) -> zenoh.Session:

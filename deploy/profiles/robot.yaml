@@ -26,5 +26,6 @@ services:
     settings: {resolution: 0.05, delta_period: 0.1, params: {fast: true},
                snapshot_file: /var/lib/octodiff/map.ot}
   - name: comparator                        # model vs map/delta -> cells
+    # add `worldmodel_live: true` for object-level answers (docs/deployment.md, Robots)
     settings: {model_file: /var/lib/octodiff/model.bt, period: 0.05}
   - clusterer                               # cells -> changes (to the worldmodel)

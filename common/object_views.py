@@ -1,0 +1,142 @@
+"""What the target map shows *inside* known objects: the evidence a "missing" claim needs.
+
+Map-vs-map comparison finds model surfaces the target map sees free. A live map holds only
+the part of the drive made so far, so a face it has seen only at a grazing angle, or through a
+narrow gap, or a rim one cell off after a small calibration error, comes out free although the
+object is there: a thin sheet of "missing" cells on an unchanged object (docs/quality.md). An
+object that is really gone looks different from inside: the target sees *through* it, free
+space where the model, which the object hid, never saw free; and nothing occupied is left in
+its place.
+
+:func:`view_objects` counts, for each object box shrunk by ``shrink`` cells on every side (its
+interior: a face shifted by a cell stays out of it), the interior cells the target knows, the
+ones it has occupied, and the ones it has free while the model does not (unknown or occupied
+there): ``seen_through``. Association (`association`) asks for a good share seen through and
+an almost empty interior before it reports an object missing; without a view (no interior
+cell, or no view given) it decides from the change report alone, as before.
+
+Both maps are rasterised only over the boxes asked about (call it with the objects the cycle's
+missing cells touch: :func:`touched`), so it costs a few ms per cycle.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+import numpy.typing as npt
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+from octodiff.common.change_detection import (
+    InconsistentCells,
+    MapLike,
+    box_keys,
+    leaves_in,
+    rasterize_states,
+    state_threshold,
+)
+from octodiff.common.change_report import ChangeKind, ComparisonParams
+
+__all__ = ["ObjectView", "touched", "view_objects"]
+
+F64 = npt.NDArray[np.float64]
+Box = tuple[npt.ArrayLike, npt.ArrayLike]
+FREE, OCCUPIED = 1, 2
+
+
+class ObjectView(BaseModel):
+    """The target map inside one object's interior (counts of finest cells)."""
+
+    model_config = ConfigDict(frozen=True, extra="forbid")
+
+    id: str = Field(min_length=1, max_length=256)
+    cells: int = Field(ge=1, description="interior cells (the box shrunk by `shrink` cells)")
+    known: int = Field(ge=0, description="of them known in the target")
+    occupied: int = Field(ge=0, description="of them occupied in the target")
+    seen_through: int = Field(ge=0, description="of them free in the target and not known "
+                              "free in the model")
+
+    @model_validator(mode="after")
+    def _counts(self) -> ObjectView:
+        if not self.occupied <= self.known <= self.cells:
+            raise ValueError(f"object view {self.id!r}: need occupied <= known <= cells, got "
+                             f"{self.occupied}, {self.known}, {self.cells}")
+        if self.seen_through > self.known - self.occupied:
+            raise ValueError(f"object view {self.id!r}: seen_through {self.seen_through} "
+                             f"exceeds the free cells {self.known - self.occupied}")
+        return self
+
+    @property
+    def seen_through_share(self) -> float:
+        """Share of the interior the target sees through (0..1)."""
+        return self.seen_through / self.cells
+
+    @property
+    def occupied_share(self) -> float:
+        """Occupied share of the interior the target knows (0 when it knows none)."""
+        return self.occupied / self.known if self.known else 0.0
+
+
+def _interior(lo: F64, hi: F64, res: float, shrink: int) -> tuple[npt.NDArray[np.int64],
+                                                                  npt.NDArray[np.int64]]:
+    return box_keys(lo + shrink * res, hi - shrink * res, res)
+
+
+def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
+                 shrink: int = 1, params: ComparisonParams | None = None
+                 ) -> list[ObjectView]:
+    """One :class:`ObjectView` per box (``id -> (lo, hi)``, world metres) whose interior
+    holds a cell centre, in the order given. Raises ValueError if the resolutions differ or
+    a box is not finite or inverted."""
+    p = params or ComparisonParams()
+    res = float(target.resolution)
+    if not np.isclose(float(model.resolution), res, rtol=1e-9, atol=0.0):
+        raise ValueError(f"resolutions differ: model {float(model.resolution):g} m, "
+                         f"target {res:g} m")
+    if shrink < 0:
+        raise ValueError(f"shrink must be >= 0 cells, got {shrink}")
+    ranges: list[tuple[str, npt.NDArray[np.int64], npt.NDArray[np.int64]]] = []
+    for oid, (blo, bhi) in boxes.items():
+        lo, hi = np.asarray(blo, np.float64).reshape(3), np.asarray(bhi, np.float64).reshape(3)
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
+            raise ValueError(f"box of {oid!r} must be finite with lo <= hi, got {lo}, {hi}")
+        kmin, kmax = _interior(lo, hi, res, shrink)
+        if np.all(kmin <= kmax):
+            ranges.append((oid, kmin, kmax))
+    if not ranges:
+        return []
+    # select the leaves near all boxes once, then each box from that subset
+    umin = np.min([r[1] for r in ranges], axis=0)
+    umax = np.max([r[2] for r in ranges], axis=0)
+    mleaves, tleaves = leaves_in(model, umin, umax), leaves_in(target, umin, umax)
+    mthr, tthr = state_threshold(model, p), state_threshold(target, p)
+    out = []
+    for oid, kmin, kmax in ranges:
+        dims = kmax - kmin + 1
+        ms = rasterize_states(leaves_in(mleaves, kmin, kmax), mthr, kmin, dims)
+        ts = rasterize_states(leaves_in(tleaves, kmin, kmax), tthr, kmin, dims)
+        known = int(np.count_nonzero(ts))
+        occ = int(np.count_nonzero(ts == OCCUPIED))
+        through = int(np.count_nonzero((ts == FREE) & (ms != FREE)))
+        out.append(ObjectView(id=oid, cells=int(np.prod(dims)), known=known, occupied=occ,
+                              seen_through=through))
+    return out
+
+
+def touched(boxes: Mapping[str, Box], cells: InconsistentCells, margin: float = 0.05
+            ) -> list[str]:
+    """Ids of the boxes (grown by ``margin``) holding the centre of a missing cell: the
+    objects a cycle's "missing" reports can be about."""
+    mi = cells.kind == ChangeKind.MISSING.code
+    if not np.any(mi) or not boxes:
+        return []
+    c = cells.centers()[mi]
+    ids = list(boxes)
+    lo = np.asarray([np.asarray(boxes[i][0], np.float64).reshape(3) for i in ids]) - margin
+    hi = np.asarray([np.asarray(boxes[i][1], np.float64).reshape(3) for i in ids]) + margin
+    # boxes x cells would be large for a big map: test the cells' bounding box first
+    cmin, cmax = c.min(axis=0), c.max(axis=0)
+    near = np.flatnonzero(np.all((hi >= cmin) & (lo <= cmax), axis=1))
+    hit: Sequence[int] = [int(k) for k in near
+                          if np.any(np.all((c >= lo[k]) & (c <= hi[k]), axis=1))]
+    return [ids[k] for k in hit]
