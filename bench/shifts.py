@@ -18,9 +18,10 @@ At every point it times, as median (and minimum: on a shared machine the median 
 the load) of ``--repeats`` runs after a warm-up:
 
 * ``uncached``: ``estimate_shifts(model, live, boxes, groups=groups)``, each call reading
-  the model's cells again (what every cycle paid before ``ModelCells``);
-* ``cached``: the same with ``cells=ModelCells(model, boxes)`` made once for the run, as the
-  comparator and ``drive`` keep it (its one-off build time is printed apart);
+  the model's cells again (what a caller without a cache pays; the code before
+  ``ShiftCache`` paid more, see docs/performance.md);
+* ``cached``: the same with ``cache=ShiftCache()`` kept for the run, as the comparator and
+  ``drive`` keep it (the one-off time of making its model side is printed apart);
 
 on the live map as an ``OccupancyMap`` (``drive``) and as a ``LeafSet`` (the comparator's
 replica), checks that both paths give the same shifts, and prints ms per cycle and the ratio.
@@ -43,7 +44,7 @@ from typing import Any
 import numpy as np
 
 from octodiff.common.leaves import LeafSet
-from octodiff.common.object_shift import Box, ModelCells, ObjectShift, estimate_shifts, parse_fixed
+from octodiff.common.object_shift import Box, ObjectShift, ShiftCache, estimate_shifts, parse_fixed
 from octodiff.common.occupancy_map import OccupancyMap
 
 MapLike = OccupancyMap | LeafSet
@@ -153,8 +154,10 @@ def _key(s: list[ObjectShift]) -> list[tuple[Any, ...]]:
 
 def run(model: MapLike, lives: list[tuple[str, MapLike]], boxes: Mapping[str, Box],
         groups: Mapping[str, str], repeats: int) -> list[dict[str, Any]]:
+    ShiftCache().prepare(model, boxes)  # warm-up (JIT)
+    cache = ShiftCache()
     t0 = time.perf_counter()
-    cells = ModelCells(model, boxes)
+    cache.prepare(model, boxes)
     build_ms = 1e3 * (time.perf_counter() - t0)
     rows = []
     for name, live in lives:
@@ -163,17 +166,19 @@ def run(model: MapLike, lives: list[tuple[str, MapLike]], boxes: Mapping[str, Bo
             targets = [("map", live), ("leaves", live.to_leaves())]
         for kind, tgt in targets:
             a = estimate_shifts(model, tgt, boxes, groups=groups)
-            b = estimate_shifts(model, tgt, boxes, groups=groups, cells=cells)
+            b = estimate_shifts(model, tgt, boxes, groups=groups, cache=cache)
             if _key(a) != _key(b):
                 raise SystemExit(f"{name} ({kind}): cached shifts differ:\n{a}\n{b}")
             unc, unc_min = _median_ms(lambda t=tgt: estimate_shifts(
                 model, t, boxes, groups=groups), repeats)
             cac, cac_min = _median_ms(lambda t=tgt: estimate_shifts(
-                model, t, boxes, groups=groups, cells=cells), repeats)
+                model, t, boxes, groups=groups, cache=cache), repeats)
             rows.append({"point": name, "target": kind, "estimated": len(a),
                          "uncached_ms": round(unc, 2), "uncached_min_ms": round(unc_min, 2),
                          "cached_ms": round(cac, 2), "cached_min_ms": round(cac_min, 2),
                          "ratio": round(unc / cac, 2), "build_ms": round(build_ms, 1)})
+    if cache.builds != 1:
+        raise SystemExit(f"the cache was made {cache.builds} times, not once")
     return rows
 
 
@@ -210,7 +215,7 @@ def main(argv: list[str] | None = None) -> int:
             print(json.dumps({**r, "racks": len(boxes), "load": round(load, 2)}))
         return 0
     print(f"{len(boxes)} racks, {a.repeats} repeats, load {load:.2f} on {os.cpu_count()} cores; "
-          f"ModelCells built once in {rows[0]['build_ms']:.1f} ms")
+          f"model side made once in {rows[0]['build_ms']:.1f} ms")
     print(f"{'point':<16} {'target':<7} {'est':>3}  {'uncached ms':>15}  {'cached ms':>15}  "
           f"{'ratio':>5}")
     for r in rows:

@@ -362,6 +362,8 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     # 4. moves: pair each missing object with the nearest similar exceeding report
     moves: list[tuple[int, _Report, _Report, FloatArray]] = []
     for x, k in sorted(miss_obj, key=lambda t: -t[0].r.volume):
+        if any(m[0] == k for m in moves):
+            continue  # one move per object: its largest old-place report made it (rule 5)
         name = index.names[k]
         radius = p.move_radius.get(name, 0.3)
         best_j, best_d, best_delta = -1, np.inf, np.zeros(3)

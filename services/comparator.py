@@ -52,6 +52,7 @@ from octodiff.common.map_messages import MapDelta, MapSnapshot
 from octodiff.common.object_shift import (
     Box,
     ObjectShift,
+    ShiftCache,
     ShiftParams,
     estimate_shifts,
     parse_fixed,
@@ -143,6 +144,7 @@ class ComparatorService(Service[ComparatorSettings, ComparatorParams]):
             self.model = self.params.regions.model_copy(deep=True)
             self.set_metric("regions", len(self.model.regions))
         self.fixed: tuple[dict[str, Box], dict[str, str]] = ({}, {})
+        self.shift_cache = ShiftCache()  # the model's cells per box, made once (not per cycle)
         if s.fixed_file is not None:
             self.fixed = load_fixed(s.fixed_file)
             self.set_metric("fixed_objects", len(self.fixed[0]))
@@ -255,7 +257,7 @@ class ComparatorService(Service[ComparatorSettings, ComparatorParams]):
             if self.fixed[0]:
                 sp = p.shift.model_copy(update={"occupancy_threshold": p.occupancy_threshold})
                 shifts = tuple(estimate_shifts(self.model, target, self.fixed[0], sp,
-                                               self.fixed[1]))
+                                               self.fixed[1], cache=self.shift_cache))
                 self.set_metric("shifts", len(shifts))
         self.cycles += 1
         self.publish(self.cells_key, InconsistentCellsMessage.from_cells(

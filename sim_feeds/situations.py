@@ -50,7 +50,7 @@ from pydantic import BaseModel, ConfigDict, Field
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_detection import cluster_changes, compare_maps
 from octodiff.common.change_report import ChangeReport, ComparisonParams
-from octodiff.common.object_shift import estimate_shifts, parse_fixed
+from octodiff.common.object_shift import ShiftCache, estimate_shifts, parse_fixed
 from octodiff.common.object_views import touched, view_objects
 from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.planner import CycleOutcome, Planner, WorldModelParams, notifications_for
@@ -303,6 +303,7 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
     planner = Planner(wm, params)
     # the racks whose shift the comparator registers: the World Model's as the model map was
     fixed, groups = parse_fixed(fixed_from_worldmodel(wm.graph))
+    shift_cache = ShiftCache()  # the model map's side, made once for the drive
     live = OccupancyMap(cfg.resolution)
     t0 = time.perf_counter()
     for f in _frames(scene, sensor, cfg, cfg.frames, name or scene.name):
@@ -317,7 +318,7 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
         solids = planner.index().solid_boxes()  # what the comparator looks inside
         views = view_objects(model, live, {i: solids[i] for i in touched(solids, cells)},
                              params=cp)
-        shifts = estimate_shifts(model, live, fixed, groups=groups)
+        shifts = estimate_shifts(model, live, fixed, groups=groups, cache=shift_cache)
         out.cycles += 1
         out.reports_max = max(out.reports_max, len(reports))
         if watch is not None and any(_overlaps(r, *watch) for r in reports):

@@ -66,6 +66,23 @@ def test_box_shifted_is_one_move_with_its_delta() -> None:
     assert "moved 20 cm" in ev[0].describe()
 
 
+def test_one_move_per_object_from_its_largest_old_place_report() -> None:
+    # a box shifted 28 cm along y: the strip it uncovered (large) and a sliver of its old
+    # top edge (small) are missing; the small one pairs with a sliver of the new place
+    # inside the old box, which alone would say the opposite direction
+    lo, hi = box(BOX)
+    d = np.array([0.0, 0.2, 0.0])
+    strip = rep("missing", lo, np.array([hi[0], lo[1] + 0.2, hi[2]]))
+    new_strip = rep("exceeding", np.array([lo[0], hi[1], lo[2]]), hi + d)
+    sliver_m = rep("missing", np.array([lo[0], hi[1] - 0.06, hi[2] - 0.04]), hi, 1e-4)
+    sliver_e = rep("exceeding", np.array([lo[0], lo[1] + 0.2, hi[2] - 0.04]),
+                   np.array([hi[0], lo[1] + 0.26, hi[2]]), 1e-4)
+    ev = run([strip, new_strip, sliver_m, sliver_e])
+    moves = [e for e in ev if e.kind is EventKind.MOVED]
+    assert len(moves) == 1
+    np.testing.assert_allclose(moves[0].delta, d, atol=1e-9)  # type: ignore[arg-type]
+
+
 def test_pallet_moved_and_missing() -> None:
     lo, hi = box("pallet-1")
     d = np.array([0.5, 0.0, 0.0])

@@ -11,6 +11,7 @@ import pytest
 from octodiff.common.leaves import LeafSet
 from octodiff.common.object_shift import (
     ObjectShift,
+    ShiftCache,
     ShiftParams,
     estimate_shift,
     estimate_shifts,
@@ -344,3 +345,84 @@ def test_object_shift_relative_and_validation() -> None:
     with pytest.raises(ValueError):
         ObjectShift(object_id="r", delta=(0, 0, float("inf")), center=(0, 0, 0), points=1,
                     quality=0.5)
+
+
+def _random_racks(seed: int) -> tuple[LeafSet, list[LeafSet], dict[str, list[float]],
+                                      dict[str, str]]:
+    """Six racks in two rows at seeded places, each moved by a seeded shift of up to 5 cm
+    (plus a shared calibration offset); live maps: all of it, and only the lower shelves."""
+    rng = np.random.default_rng(seed)
+    calib = rng.uniform(-0.02, 0.02, 3) * np.array([1.0, 1.0, 0.5])
+    model_k, live_k, boxes, groups = [], [], {}, {}
+    for i in range(6):
+        x = X0 + 1.45 * (i % 3) + float(rng.uniform(-0.05, 0.05))
+        y = Y0 + 3.1 * (i // 3) + float(rng.uniform(-0.05, 0.05))
+        parts = rack_cuboids(x, y, seed=int(rng.integers(1000)))
+        move = calib + np.r_[rng.uniform(-0.05, 0.05, 2), 0.0]
+        model_k.append(cells_of(parts))
+        live_k.append(cells_of(parts, tuple(float(v) for v in move)))
+        boxes[f"rack-{i}"] = rack_box(x, y)
+        groups[f"rack-{i}"] = f"row-{i // 3}"
+    floor = floor_cells((-0.5, -0.5), (4.8, 4.5))
+    model = leafset(np.unique(np.concatenate([*model_k, floor]), axis=0))
+    full = np.unique(np.concatenate([*live_k, floor]), axis=0)
+    lower = full[full[:, 2] < KEY_OFFSET + 25]
+    return model, [leafset(lower), leafset(full)], boxes, groups
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_the_cached_path_gives_exactly_the_uncached_shifts(seed: int) -> None:
+    model, lives, boxes, groups = _random_racks(seed)
+    cache = ShiftCache()
+    n = 0
+    for params in (ShiftParams(min_group=2), ShiftParams(min_group=2, search_z=0.0)):
+        for live in lives:  # as the cycles of a drive: the same cache, new live maps
+            plain = estimate_shifts(model, live, boxes, params, groups)
+            cached = estimate_shifts(model, live, boxes, params, groups, cache=cache)
+            assert cached == plain  # every field, exactly
+            n += len(plain)
+        # an OccupancyMap target (drive) and model: the same again
+        big = OccupancyMap.from_leaves(lives[1])
+        assert estimate_shifts(model, big, boxes, params, groups, cache=cache) == \
+            estimate_shifts(model, big, boxes, params, groups)
+    assert n >= 18  # most racks were estimated: the comparison is not of empty lists
+    assert cache.builds == 2  # once per params: search_z is part of the model's side's key
+
+
+def test_a_cache_is_not_reused_for_another_model_map_boxes_or_params() -> None:
+    model, lives, boxes, groups = _random_racks(3)
+    live = lives[1]
+    cache = ShiftCache()
+    a = estimate_shifts(model, live, boxes, groups=groups, cache=cache)
+    # another model map (the racks recorded 4 cm further along x): its own shifts, not the
+    # first map's from a stale cache
+    moved = leafset(model.keys.astype(np.int64) + np.array([1, 0, 0]))
+    b = estimate_shifts(moved, live, boxes, groups=groups, cache=cache)
+    assert b == estimate_shifts(moved, live, boxes, groups=groups)
+    assert b != a and cache.builds == 2
+    da = {s.object_id: s.delta[0] for s in a}
+    for s in b:
+        assert s.delta[0] == pytest.approx(da[s.object_id] - 0.04, abs=0.012)
+    # an equal map in a new object is a new map too (changes in place are not noticed)
+    again = leafset(model.keys.astype(np.int64))
+    assert estimate_shifts(again, live, boxes, groups=groups, cache=cache) == a
+    assert cache.builds == 3
+    # other boxes, or a parameter the model's side depends on: made again
+    fewer = {k: boxes[k] for k in list(boxes)[:4]}
+    got = estimate_shifts(again, live, fewer, groups=groups, cache=cache)
+    assert got == estimate_shifts(again, live, fewer, groups=groups)
+    assert [s.delta for s in got] == [s.delta for s in a[:4]] and cache.builds == 4
+    p = ShiftParams(floor_clearance=0.2)
+    assert estimate_shifts(again, live, fewer, p, groups, cache=cache) == \
+        estimate_shifts(again, live, fewer, p, groups)
+    assert cache.builds == 5
+    # a parameter only the live side uses: kept
+    estimate_shifts(again, live, fewer, p.model_copy(update={"min_quality": 0.7}), groups,
+                    cache=cache)
+    assert cache.builds == 5
+    cache.prepare(model, boxes)
+    assert cache.builds == 6
+    with pytest.raises(TypeError, match="cache: need a ShiftCache, got dict"):
+        estimate_shifts(model, live, boxes, cache={})  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="box of 'site'.*too large to register"):
+        estimate_shifts(model, live, {"site": [0, 0, 0, 80, 80, 10]}, cache=cache)
