@@ -16,13 +16,14 @@ an almost empty interior before it reports an object missing; without a view (no
 cell, or no view given) it decides from the change report alone, as before.
 
 Both maps are rasterised only over the boxes asked about (call it with the objects the cycle's
-missing cells touch: :func:`touched`), so it costs a few ms per cycle.
+missing cells touch: :func:`touched`).
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 
+import numba as nb
 import numpy as np
 import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field, model_validator
@@ -36,6 +37,8 @@ from octodiff.common.change_detection import (
     state_threshold,
 )
 from octodiff.common.change_report import ChangeKind, ComparisonParams
+from octodiff.common.leaves import LeafSet
+from octodiff.common.octree_keys import TREE_DEPTH
 
 __all__ = ["ObjectView", "touched", "view_objects"]
 
@@ -82,6 +85,44 @@ def _interior(lo: F64, hi: F64, res: float, shrink: int) -> tuple[npt.NDArray[np
     return box_keys(lo + shrink * res, hi - shrink * res, res)
 
 
+class _Picker:
+    """The leaves of a map in a small key box, fast: an :class:`OccupancyMap` answers from
+    its blocks; for a :class:`LeafSet` (no spatial index) each leaf's key range is computed
+    once and each box is one column-wise comparison over it."""
+
+    def __init__(self, m: MapLike) -> None:
+        self.map = m
+        if isinstance(m, LeafSet) and len(m):
+            size = np.left_shift(1, TREE_DEPTH - m.depth.astype(np.int32))
+            self.lo = [np.ascontiguousarray(m.keys[:, a], dtype=np.int32) for a in range(3)]
+            self.hi = [self.lo[a] + (size - 1) for a in range(3)]
+
+    def __call__(self, kmin: npt.NDArray[np.int64], kmax: npt.NDArray[np.int64]) -> LeafSet:
+        m = self.map
+        if not isinstance(m, LeafSet) or len(m) == 0:
+            return leaves_in(m, kmin, kmax)
+        near = _overlapping(self.lo[0], self.lo[1], self.lo[2], self.hi[0], self.hi[1],
+                            self.hi[2], kmin.astype(np.int32), kmax.astype(np.int32))
+        return LeafSet(m.resolution, m.keys[near], m.depth[near], m.log_odds[near])
+
+
+@nb.njit(cache=True)
+def _overlapping(x0: np.ndarray, y0: np.ndarray, z0: np.ndarray, x1: np.ndarray,
+                 y1: np.ndarray, z1: np.ndarray, kmin: np.ndarray, kmax: np.ndarray
+                 ) -> np.ndarray:
+    """Indices of the leaves whose key range [lo, hi] meets the key box [kmin, kmax]: one
+    pass, most leaves rejected on x."""
+    out = np.empty(x0.shape[0], np.int64)
+    n = 0
+    for i in range(x0.shape[0]):
+        if x0[i] > kmax[0] or x1[i] < kmin[0] or y0[i] > kmax[1] or y1[i] < kmin[1] \
+                or z0[i] > kmax[2] or z1[i] < kmin[2]:
+            continue
+        out[n] = i
+        n += 1
+    return out[:n]
+
+
 def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
                  shrink: int = 1, params: ComparisonParams | None = None
                  ) -> list[ObjectView]:
@@ -105,16 +146,13 @@ def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
             ranges.append((oid, kmin, kmax))
     if not ranges:
         return []
-    # select the leaves near all boxes once, then each box from that subset
-    umin = np.min([r[1] for r in ranges], axis=0)
-    umax = np.max([r[2] for r in ranges], axis=0)
-    mleaves, tleaves = leaves_in(model, umin, umax), leaves_in(target, umin, umax)
+    pick_m, pick_t = _Picker(model), _Picker(target)
     mthr, tthr = state_threshold(model, p), state_threshold(target, p)
     out = []
     for oid, kmin, kmax in ranges:
         dims = kmax - kmin + 1
-        ms = rasterize_states(leaves_in(mleaves, kmin, kmax), mthr, kmin, dims)
-        ts = rasterize_states(leaves_in(tleaves, kmin, kmax), tthr, kmin, dims)
+        ms = rasterize_states(pick_m(kmin, kmax), mthr, kmin, dims)
+        ts = rasterize_states(pick_t(kmin, kmax), tthr, kmin, dims)
         known = int(np.count_nonzero(ts))
         occ = int(np.count_nonzero(ts == OCCUPIED))
         through = int(np.count_nonzero((ts == FREE) & (ms != FREE)))

@@ -59,6 +59,16 @@ def test_a_box_still_there_is_not_seen_through() -> None:
     assert side.seen_through_share < 0.1
 
 
+def test_leaf_sets_and_maps_give_the_same_views() -> None:
+    # the comparator passes LeafSets (its replica), the situations OccupancyMaps
+    target = _scene(False, origin=(0.0, 0.3, 0.1))
+    boxes = {"box": (BOX_LO, BOX_HI), "wall": (np.array([2.8, -1.0, -0.8]),
+                                               np.array([3.2, 1.0, 0.8]))}
+    a = view_objects(MODEL, target, boxes)
+    b = view_objects(MODEL.to_leaves(), target.to_leaves(), boxes)
+    assert a == b and len(a) == 2 and a[1].occupied > 0
+
+
 def test_boxes_without_an_interior_are_left_out_and_bad_boxes_named() -> None:
     thin = (np.array([1.0, -0.3, -0.3]), np.array([1.06, 0.3, 0.3]))  # ~1 cell thick
     assert view_objects(MODEL, MODEL, {"thin": thin}) == []
