@@ -146,8 +146,7 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
         MapperService(MapperSettings(**common, resolution=resolution, delta_period=0.25,
                                      queue_size=4 * frames + 16), session=session),
         ComparatorService(ComparatorSettings(**common, model_file=str(model_path), period=0.5,
-                                             worldmodel_file=str(wm_path), params=cparams),
-                          session=session),
+                                             params=cparams), session=session),
         IngestService(IngestSettings(**common, queue_size=4 * frames + 16), session=session),
     ]
     threads = [ServiceThread(s) for s in services]
