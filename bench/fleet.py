@@ -685,16 +685,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--repeats", type=int, default=1, help="runs per fleet size")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--quick", action="store_true", help="a short window (6 s)")
-    out = ap.add_mutually_exclusive_group()
-    out.add_argument("--markdown", action="store_true", help="Markdown tables for the docs")
-    out.add_argument("--json", action="store_true", help="one JSON line per run")
+    wm_bench.add_output_options(ap)
     a = ap.parse_args(argv)
-    try:
-        sizes = [int(x) for x in a.robots.split(",") if x.strip()]
-    except ValueError:
-        ap.error(f"--robots {a.robots!r}: expected numbers like 10,50,100")
-    if not sizes or min(sizes) < 2:
-        ap.error("--robots: every fleet needs at least 2 robots (one reports, one listens)")
+    sizes = wm_bench.fleet_sizes(ap, a.robots, "10,50,100")
     if not 0 <= a.cameras <= 8:
         ap.error(f"--cameras {a.cameras}: expected 0 to 8 (the supermarket has 8 racks)")
     if (a.rate <= 0 or a.fps <= 0 or a.procs < 1 or a.repeats < 1 or a.replicas < 0

@@ -888,6 +888,24 @@ def text(r: dict[str, Any]) -> str:
             f"dropped {r['planner_dropped']}")
 
 
+def add_output_options(ap: argparse.ArgumentParser) -> None:
+    """``--markdown`` / ``--json`` (one of them), as both fleet benches print."""
+    out = ap.add_mutually_exclusive_group()
+    out.add_argument("--markdown", action="store_true", help="Markdown tables for the docs")
+    out.add_argument("--json", action="store_true", help="one JSON line per run")
+
+
+def fleet_sizes(ap: argparse.ArgumentParser, text: str, example: str) -> list[int]:
+    """The ``--robots`` fleet sizes (``ap.error`` on bad input)."""
+    try:
+        sizes = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        ap.error(f"--robots {text!r}: expected numbers like {example}")
+    if not sizes or min(sizes) < 2:
+        ap.error("--robots: every fleet needs at least 2 robots (one reports, one listens)")
+    return sizes
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=(__doc__ or "").split("\n\n")[0])
     ap.add_argument("--robots", default="10,100", help="fleet sizes, comma separated")
@@ -910,16 +928,9 @@ def main(argv: list[str] | None = None) -> int:
                     help="leave the robots' processes' setup objects in the garbage "
                     "collector's scans (by default frozen: one process carries many robots' "
                     "heaps, a real robot's collector scans only its own)")
-    out = ap.add_mutually_exclusive_group()
-    out.add_argument("--markdown", action="store_true", help="Markdown tables for the docs")
-    out.add_argument("--json", action="store_true", help="one JSON line per run")
+    add_output_options(ap)
     a = ap.parse_args(argv)
-    try:
-        sizes = [int(x) for x in a.robots.split(",") if x.strip()]
-    except ValueError:
-        ap.error(f"--robots {a.robots!r}: expected numbers like 10,100")
-    if not sizes or min(sizes) < 2:
-        ap.error("--robots: every fleet needs at least 2 robots (one reports, one listens)")
+    sizes = fleet_sizes(ap, a.robots, "10,100")
     if a.rate <= 0 or a.procs < 1 or a.repeats < 1 or (a.replicas is not None
                                                         and a.replicas < 1):
         ap.error("--rate must be positive, --procs, --repeats and --replicas at least 1")

@@ -15,8 +15,8 @@ there): ``seen_through``. Association (`association`) asks for a good share seen
 an almost empty interior before it reports an object missing; without a view (no interior
 cell, or no view given) it decides from the change report alone, as before.
 
-Both maps are rasterised only over the boxes asked about (call it with the objects the cycle's
-missing cells touch: :func:`touched`).
+Both maps are rasterised only over the boxes asked about: a cycle asks about the objects its
+missing cells touch (:func:`view_touched`).
 """
 
 from __future__ import annotations
@@ -40,7 +40,7 @@ from octodiff.common.change_report import ChangeKind, ComparisonParams
 from octodiff.common.leaves import LeafSet
 from octodiff.common.octree_keys import TREE_DEPTH
 
-__all__ = ["ObjectView", "touched", "view_objects"]
+__all__ = ["ObjectView", "touched", "view_objects", "view_touched"]
 
 F64 = npt.NDArray[np.float64]
 Box = tuple[npt.ArrayLike, npt.ArrayLike]
@@ -159,6 +159,15 @@ def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
         out.append(ObjectView(id=oid, cells=int(np.prod(dims)), known=known, occupied=occ,
                               seen_through=through))
     return out
+
+
+def view_touched(model: MapLike, target: MapLike, cells: InconsistentCells,
+                 boxes: Mapping[str, Box], *, params: ComparisonParams | None = None
+                 ) -> list[ObjectView]:
+    """One comparison cycle's looks inside objects: :func:`view_objects` of the ``boxes``
+    that the cycle's missing ``cells`` touch (what the comparator sends with its cells)."""
+    return view_objects(model, target, {i: boxes[i] for i in touched(boxes, cells)},
+                        params=params)
 
 
 def touched(boxes: Mapping[str, Box], cells: InconsistentCells, margin: float = 0.05

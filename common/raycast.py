@@ -93,6 +93,16 @@ def _d_first(tD, tA, tB, DA, DB):  # type: ignore[no-untyped-def]
 
 
 @nb.njit(cache=True, inline="always")
+def _step(tD, dD, uD, tA, dA, uA, tB, dB, uB, u, DA, DB, AB):  # type: ignore[no-untyped-def]
+    """One DDA step: the axis whose crossing is next advances its tMax and the index."""
+    if _d_first(tD, tA, tB, DA, DB):
+        return tD + dD, tA, tB, u + uD
+    if _first(tA, tB, AB):
+        return tD, tA + dA, tB, u + uA
+    return tD, tA, tB + dB, u + uB
+
+
+@nb.njit(cache=True, inline="always")
 def _walk(scratch, idx, idx_end, n_end, n_free, flen, tD, dD, sD, tA, dA, sA, tB, dB, sB,  # type: ignore[no-untyped-def]
           DA, DB, AB):
     """The incremental phase of OctoMap's DDA with axes given as (D)ominant, A, B.
@@ -115,29 +125,13 @@ def _walk(scratch, idx, idx_end, n_end, n_free, flen, tD, dD, sD, tA, dA, sA, tB
     n = 1
     uD, uA, uB = np.uint64(sD), np.uint64(sA), np.uint64(sB)
     while n < n_free:
-        if _d_first(tD, tA, tB, DA, DB):
-            tD += dD
-            u += uD
-        elif _first(tA, tB, AB):
-            tA += dA
-            u += uA
-        else:
-            tB += dB
-            u += uB
+        tD, tA, tB, u = _step(tD, dD, uD, tA, dA, uA, tB, dB, uB, u, DA, DB, AB)
         if u < size and scratch[u] == 0:  # read first: rays share cells near the origin
             scratch[u] = 1
         n += 1
     u_end = np.uint64(idx_end)
     while n < MAX_STEPS:
-        if _d_first(tD, tA, tB, DA, DB):
-            tD += dD
-            u += uD
-        elif _first(tA, tB, AB):
-            tA += dA
-            u += uA
-        else:
-            tB += dB
-            u += uB
+        tD, tA, tB, u = _step(tD, dD, uD, tA, dA, uA, tB, dB, uB, u, DA, DB, AB)
         if n == n_end and u == u_end:
             return
         if min(min(tD, tA), tB) > flen:

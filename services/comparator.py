@@ -57,7 +57,7 @@ from octodiff.common.object_shift import (
     estimate_shifts,
     parse_fixed,
 )
-from octodiff.common.object_views import ObjectView, touched, view_objects
+from octodiff.common.object_views import ObjectView, view_touched
 from octodiff.common.octomap_io import load_octomap, read_octomap
 from octodiff.common.regions import RegionModel, load_regions
 from octodiff.common.worldmodel_regions import fixed_from_worldmodel
@@ -249,9 +249,7 @@ class ComparatorService(Service[ComparatorSettings, ComparatorParams]):
             cells = compare_maps(self.model, target, p)
             index = self._world_index()
             if index is not None:
-                solids = index.solid_boxes()
-                views = tuple(view_objects(self.model, target,
-                                           {i: solids[i] for i in touched(solids, cells)},
+                views = tuple(view_touched(self.model, target, cells, index.solid_boxes(),
                                            params=p))
                 self.set_metric("views", len(views))
             if self.fixed[0]:

@@ -51,7 +51,7 @@ from octodiff.common.camera import Intrinsics
 from octodiff.common.change_detection import cluster_changes, compare_maps
 from octodiff.common.change_report import ChangeReport, ComparisonParams
 from octodiff.common.object_shift import ShiftCache, estimate_shifts, parse_fixed
-from octodiff.common.object_views import touched, view_objects
+from octodiff.common.object_views import view_touched
 from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.planner import CycleOutcome, Planner, WorldModelParams, notifications_for
 from octodiff.common.regions import SearchRegion
@@ -315,9 +315,7 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
         out.render_s += t1 - t0
         cells = compare_maps(model, live, cp)
         reports = cluster_changes(cells, cp, source=ROBOT, stamp=f.stamp)
-        solids = planner.index().solid_boxes()  # what the comparator looks inside
-        views = view_objects(model, live, {i: solids[i] for i in touched(solids, cells)},
-                             params=cp)
+        views = view_touched(model, live, cells, planner.index().solid_boxes(), params=cp)
         shifts = estimate_shifts(model, live, fixed, groups=groups, cache=shift_cache)
         out.cycles += 1
         out.reports_max = max(out.reports_max, len(reports))

@@ -22,10 +22,10 @@ import numpy as np
 import yaml
 import zenoh
 from netutil import free_port, stop, wait_for
+from test_worldmodel_service import missing_report
 
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_messages import ChangeReports, InconsistentCellsMessage
-from octodiff.common.change_report import ChangeKind, ChangeReport
 from octodiff.common.codec import ZENOH_ENCODING, decode, encode
 from octodiff.common.keys import RobotKeys, WorldModelKeys
 from octodiff.common.map_messages import MapSnapshot
@@ -410,16 +410,6 @@ def test_pipeline_under_up_survives_each_service_killed_in_turn(tmp_path: Path) 
 # --------------------------------------------------------------------------------------------
 # The planner's store stops taking writes (a full disk)
 # --------------------------------------------------------------------------------------------
-
-
-def missing_report(oid: str) -> ChangeReport:
-    """One cluster filling box ``oid``'s world box, reported missing."""
-    b = G.world_box(oid)
-    assert b is not None
-    lo, hi = b
-    return ChangeReport(kind=ChangeKind.MISSING, center=tuple((lo + hi) / 2),
-                        volume=float(np.prod(hi - lo)), bbox_min=tuple(lo), bbox_max=tuple(hi),
-                        cells=20, confidence=0.9)
 
 
 def test_planner_store_write_failure_drops_the_update_and_recovers(tmp_path: Path) -> None:

@@ -44,6 +44,7 @@ BOXES = sorted(n.id for n in G.of_name("box"))
 
 
 def missing_report(oid: str) -> ChangeReport:
+    """One cluster filling box ``oid``'s world box, reported missing."""
     b = G.world_box(oid)
     assert b is not None
     lo, hi = b
