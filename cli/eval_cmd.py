@@ -210,6 +210,8 @@ def situations_command(
     odometry: Annotated[bool, typer.Option(help="raw odometry drift on both recordings "
                                            "(default: the robot is localised)")] = False,
     seed: Annotated[int, typer.Option(help="seed of the situations and of sensor noise")] = 0,
+    settle: Annotated[float, typer.Option(help="seconds the robot stands still after its "
+                                          "lap, its comparator still cycling")] = 5.0,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
 ) -> None:
     """Drive the robot through every supermarket situation as the live pipeline would (live
@@ -235,7 +237,8 @@ def situations_command(
                     f"{', '.join(SITUATIONS)}")
     try:
         cfg = SituationConfig(resolution=resolution, frames=frames, cycle_frames=cycle_frames,
-                              intrinsics=intrinsics, odometry=odometry, seed=seed)
+                              intrinsics=intrinsics, odometry=odometry, seed=seed,
+                              settle_seconds=settle)
     except ValidationError as e:
         raise _fail(summarize_validation_error(e)) from None
     t0 = time.perf_counter()
@@ -257,8 +260,8 @@ def situations_command(
     false = sum(len(r.false_updates) for r in results)
     summary = (f"{ok}/{len(results)} correct, {false} false update(s); resolution "
                f"{resolution:g} m, {frames} {intrinsics.upper()} frames per drive, a cycle "
-               f"every {cycle_frames} frames, {'raw odometry' if odometry else 'localised'}; "
-               f"{total:.0f} s")
+               f"every {cycle_frames} frames, {'raw odometry' if odometry else 'localised'}, "
+               f"{settle:g} s standing after the lap; {total:.0f} s")
     if markdown:
         typer.echo(markdown_table(results))
         typer.echo("")

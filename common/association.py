@@ -18,25 +18,39 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    is known empty), exceeding into an empty box -> ``FILLED``.
 4. **Moved**: a missing report fitting solid O, and an exceeding report of similar volume
    (ratio within ``volume_ratio``) that no other object explains, displaced by at most
-   ``move_radius``, make one ``MOVED``. The displacement: along an axis where the exceeding
-   report reaches past O's box on one side only, how far it reaches past it (a move shorter
-   than O uncovers a strip at one end and takes one beyond the other: their centres are
-   about O's length apart, whatever the move); along the other axes the difference of the
-   reports' box centres (z kept 0 for floor and shelf objects: they slide on their support). Several
-   objects of one rack moving by the same small delta, or structure evidence on both sides,
-   are the **rack nudged**.
+   ``move_radius``, make one ``MOVED`` (when O's view, if any, sees through at least
+   ``move_seen_through`` of it: the strip it uncovered). The displacement: along an axis
+   where the exceeding report reaches past O's box on one side only, how far it reaches
+   past it (a move shorter than O uncovers a strip at one end and takes one beyond the
+   other: their centres are about O's length apart, whatever the move); along a
+   horizontal axis where it stays within O's extent, 0 (the reports show different parts
+   of O: a strip against a face); where it stays within on both, the difference of the
+   reports' box centres. Floor and shelf objects slide on their support: a pair more than
+   ``slide_dz_max`` apart in height is no move, and a move's z is kept 0. Several objects of
+   one rack moving by the same small delta, or structure evidence on both sides, are the
+   **rack nudged**. Other exceeding reports inside the moved box are more of its new place
+   (one move, no extra box), and all of them together say where it went.
 5. **Missing**: a missing report fitting solid O with no partner is O ``MISSING``, unless O
    moved in this cycle (then it is more of O's old place), or the target map, looking inside
    O (an :class:`~octodiff.common.object_views.ObjectView`), does not see through it
-   (``seen_through``) or still finds it occupied (``empty_ratio``): a sheet of free cells on
-   a face seen at a grazing angle is no missing object. The same view must show a box's
-   content seen through before it is ``EMPTIED`` (rule 3).
-6. **New**: an exceeding report no object explains (nor a rack part: a slab no thicker than
-   ``structure_margin`` that close to one is its surface seen off) is, inside a rack's box,
-   an ``EXTRA``
-   box in that rack; elsewhere an ``OBSTACLE`` candidate (the confirmer turns a candidate
-   that moves into a ``PERSON``); outside racks, within ``same_thing_gap`` of a known
-   obstacle, it is more of that obstacle (one trolley seen as two clusters).
+   (``seen_through``, and ``seen_through_low`` of its lower half) or still finds it
+   occupied (``empty_ratio``): a sheet of free cells on a face seen at a grazing angle, or
+   the top layers of a box seen through above its content, is no missing object. The same
+   view must show a box's content seen through before it is ``EMPTIED`` (rule 3; not low
+   down: the box's walls still hide the lower part of its inside).
+6. **New**: an exceeding report no object explains is, first, a box **moved** when it is a
+   slab no thicker than ``face_thickness`` spanning a present box's width and height in
+   front of its face, ``face_min_shift`` to ``move_radius`` off, in its rack (a box slid
+   towards the aisle shows only its new front: its old one is out of sight, nothing is
+   missing; a new box of exactly that width put right in front of it would read the same).
+   Otherwise (nor a rack part: a slab no thicker than ``structure_margin`` that close to
+   one is its surface seen off, and so is a report ``structure_fit`` inside one) it is,
+   inside a rack's box, an ``EXTRA`` box in that rack; elsewhere, reaching down to within
+   ``floor_gap`` of the floor or resting on another exceeding report (what hangs in the air
+   stands on nothing: a surface seen between two racks), an ``OBSTACLE`` candidate (the
+   confirmer turns a candidate that moves into a ``PERSON``); outside racks, within
+   ``same_thing_gap`` of a known obstacle, it is more of that obstacle (one trolley seen as
+   two clusters).
 
 Missing reports that fit nothing or the old place of an object whose move was accepted, and
 exceeding reports inside a present solid without a missing partner, are explained already
@@ -85,6 +99,9 @@ class AssociationParams(BaseModel):
     move_radius: dict[str, float] = Field(
         default_factory=lambda: {"box": 0.45, "pallet": 1.2, "obstacle": 1.0, "rack": 0.15})
     volume_ratio: float = Field(4.0, ge=1.0)
+    slide_dz_max: float = Field(0.15, ge=0.0, description="height change of a sliding "
+                                "object's move at most (a 30 cm slide down an inclined "
+                                "shelf: ~4 cm), m")
     rack_nudge_max: float = Field(0.12, gt=0.0, description="largest move read as a nudge")
     rack_nudge_spread: float = Field(0.03, gt=0.0, description="deltas agreeing within, m")
     shift_min: float = Field(0.027, gt=0.0, description="a rack's registered shift (against "
@@ -94,13 +111,35 @@ class AssociationParams(BaseModel):
                              "3.3 and 5.0 cm")
     same_thing_gap: float = Field(0.15, ge=0.0, description="an unexplained cluster outside "
                                   "racks this close to a known obstacle is more of it, m")
+    structure_fit: float = Field(0.75, gt=0.0, le=1.0, description="share of a report "
+                                 "(not a thin slab) inside a rack part's box that makes it "
+                                 "the part's surface: an inclined board's box is tall, and "
+                                 "a box put on it is half inside it")
+    floor_gap: float = Field(0.3, ge=0.0, description="an obstacle stands on the floor (z 0 "
+                             "of the site frame): an unexplained cluster outside the racks "
+                             "whose bottom is higher than this is no obstacle (a surface "
+                             "seen in the gap between two racks), m")
     structure_margin: float = Field(0.1, ge=0.0, description="an exceeding slab no thicker "
                                     "than this (across x or y) within this of a rack part is "
                                     "the part's own surface (seen a few cm off, or nudged "
                                     "with its rack), m")
+    face_min_shift: float = Field(0.08, gt=0.0, description="a box seen moved by its face "
+                                  "alone (rule 6) moved at least this far: a face a few cm "
+                                  "off is calibration error, m")
+    face_thickness: float = Field(0.16, gt=0.0, description="thickest slab read as a box's "
+                                  "face (the surface and the cells just behind it), m")
     seen_through: float = Field(0.22, ge=0.0, le=1.0, description="share of an object's "
                                 "interior the target must see through (free where the model "
                                 "never saw free) before it is missing or emptied")
+    seen_through_low: float = Field(0.02, ge=0.0, le=1.0, description="share of the lower "
+                                    "half of the interior a missing object must be seen "
+                                    "through too: on the situations gone boxes and pallets "
+                                    "0.08-0.95, unchanged boxes seen through above their "
+                                    "content 0.00")
+    move_seen_through: float = Field(0.03, ge=0.0, le=1.0, description="share of an "
+                                     "object's interior a move must see through (the strip "
+                                     "it uncovered): on the situations moved objects "
+                                     "0.05-0.36, a face seen off by a cell 0.00")
     empty_ratio: float = Field(0.15, ge=0.0, le=1.0, description="largest occupied share of "
                                "the known interior of an object reported missing")
 
@@ -216,14 +255,65 @@ def _shift(x: _Report, y: _Report, olo: FloatArray, ohi: FloatArray, tol: float
     place exceeding ``y``. An object moved by less than its own length leaves a strip
     uncovered at one end and takes a strip beyond the other, so the two centres are about one
     object length apart whatever the move: along an axis where ``y`` reaches past the object
-    on one side only (by more than ``tol``), the move is how far it reaches past it; along
-    the others (``y`` within the old extent, or past both sides) the difference of the two
-    boxes' centres (not of the cells' centres: the two reports may show different faces)."""
+    on one side only (by more than ``tol``), the move is how far it reaches past it. Along a
+    horizontal axis where ``y`` stays within the old extent it moved by less than ``tol``:
+    0 (the two reports show different parts, the whole uncovered strip against one face; a
+    pallet moved 46 cm along x read 54 cm along y from the centres). Where ``y`` stays within
+    on both horizontal axes, or reaches past both sides, nothing says where it went but the
+    difference of the two boxes' centres (not of the cells' centres: the reports may show
+    different faces)."""
     d = (y.lo + y.hi) / 2 - (x.lo + x.hi) / 2
     past_hi = y.hi > ohi + tol
     past_lo = y.lo < olo - tol
-    return np.asarray(np.where(past_hi & ~past_lo, y.hi - ohi,
-                               np.where(past_lo & ~past_hi, y.lo - olo, d)), np.float64)
+    one_side = np.where(past_hi & ~past_lo, y.hi - ohi, np.where(past_lo & ~past_hi,
+                                                                   y.lo - olo, d))
+    within = ~past_hi & ~past_lo
+    within[2] = False
+    if bool(within[:2].all()):
+        return np.asarray(d, np.float64)
+    return np.asarray(np.where(within, 0.0, one_side), np.float64)
+
+
+def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, skip: set[int]
+               ) -> tuple[int, FloatArray] | None:
+    """A box seen moved by its face alone (rule 6): exceeding slab ``x`` (at most
+    ``face_thickness`` thick) that spans a present box's width (both ends within
+    ``margin``) and height range, parallel to the box's face at ``face_min_shift`` to
+    ``move_radius`` in front of it, in the box's rack.
+    A box slid along its lane towards the aisle shows only its new front; its old front is
+    behind it, out of sight, so nothing is reported missing. Returns (box, delta)."""
+    g = p.margin
+    ext = x.hi - x.lo
+    a = int(np.argmin(ext[:2]))  # the slab's normal
+    b = 1 - a
+    if float(ext[a]) > p.face_thickness:
+        return None
+    boxes = index.select(("box",))
+    if boxes.size == 0:
+        return None
+    lo, hi = index.lo[boxes], index.hi[boxes]
+    width = (np.abs(x.lo[b] - lo[:, b]) <= g) & (np.abs(x.hi[b] - hi[:, b]) <= g)
+    zin = np.clip(np.minimum(x.hi[2], hi[:, 2]) - np.maximum(x.lo[2], lo[:, 2]), 0, None)
+    height = zin >= 0.5 * max(float(ext[2]), 1e-9)
+    c = float(x.c[a])
+    d = np.where(c < lo[:, a], c - lo[:, a], np.where(c > hi[:, a], c - hi[:, a], 0.0))
+    reach = p.move_radius.get("box", 0.3)
+    ok = width & height & (np.abs(d) >= p.face_min_shift) & (np.abs(d) <= reach)
+    best: tuple[int, float] | None = None  # (box, signed shift)
+    for i in np.flatnonzero(ok).tolist():
+        k = int(boxes[i])
+        rk = index.rack[k]
+        rack_k = index.ids.index(rk) if rk is not None else None
+        if k in skip or rack_k is None or not (
+                np.all(x.c >= index.lo[rack_k]) and np.all(x.c <= index.hi[rack_k])):
+            continue
+        if best is None or abs(float(d[i])) < abs(best[1]):
+            best = (k, float(d[i]))
+    if best is None:
+        return None
+    delta = np.zeros(3)
+    delta[a] = best[1]
+    return best[0], delta
 
 
 def _event(kind: EventKind, rep: _Report | None, *, source: str, stamp: float,
@@ -258,13 +348,16 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     out = CycleResult()
     seen = views or {}
 
-    def gone(k: int) -> bool:
-        """Does the view inside object k (if any) agree that it (or its content) is
-        gone?"""
+    def gone(k: int, whole: bool = True) -> bool:
+        """Does the view inside object k (if any) agree that it (``whole``) or its content
+        is gone? Only a whole object gone is seen through low down too: an emptied box's
+        walls still hide the lower part of its inside from the aisle."""
         v = seen.get(index.ids[k])
         if v is None:
             return True
-        ok = v.seen_through_share >= p.seen_through and v.occupied_share <= p.empty_ratio
+        low = v.seen_through_low_share
+        ok = v.seen_through_share >= p.seen_through and v.occupied_share <= p.empty_ratio \
+            and (not whole or low is None or low >= p.seen_through_low)
         if not ok:
             out.not_seen_through += 1
         return ok
@@ -279,13 +372,13 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     racks = index.select(("rack",))
     g = p.margin
 
-    def best(x: _Report, cand: npt.NDArray[np.intp], grow: float | None = None
-             ) -> int | None:
+    def best(x: _Report, cand: npt.NDArray[np.intp], grow: float | None = None,
+             fit: float | None = None) -> int | None:
         if cand.size == 0:
             return None
         m = g if grow is None else grow
         f = _fit(x.lo, x.hi, index.lo[cand] - m, index.hi[cand] + m)
-        ok = f >= p.fit
+        ok = f >= (p.fit if fit is None else fit)
         if not ok.any():
             return None
         vol = np.prod(index.hi[cand] - index.lo[cand], axis=1)
@@ -340,7 +433,7 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         if index.names[k] == "box" and inside_sides(x, k):
             if index.fill[k] <= 0:  # the content of a box known to be empty: in the model
                 out.explained += 1
-            elif gone(k):
+            elif gone(k, whole=False):
                 out.events.append(_event(EventKind.EMPTIED, x, source=source, stamp=stamp,
                                          object_id=index.ids[k], name="box"))
             x.used = True
@@ -364,6 +457,9 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     for x, k in sorted(miss_obj, key=lambda t: -t[0].r.volume):
         if any(m[0] == k for m in moves):
             continue  # one move per object: its largest old-place report made it (rule 5)
+        v = seen.get(index.ids[k])
+        if v is not None and v.seen_through_share < p.move_seen_through:
+            continue  # nothing of its old place is seen through: it has not left it
         name = index.names[k]
         radius = p.move_radius.get(name, 0.3)
         best_j, best_d, best_delta = -1, np.inf, np.zeros(3)
@@ -372,12 +468,28 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
                 continue
             ratio = max(y.r.volume, 1e-12) / max(x.r.volume, 1e-12)
             shift = _shift(x, y, index.lo[k], index.hi[k], g)
-            dist = float(np.linalg.norm(shift))  # 3D: a box on another shelf is no shift
+            dist = float(np.linalg.norm(shift))
+            if name in SLIDING_NAMES and abs(float(shift[2])) > p.slide_dz_max:
+                continue  # a box on another shelf (or a face seen above it) is no slide
             if dist <= radius and 1 / p.volume_ratio <= ratio <= p.volume_ratio \
                     and dist < best_d:
                 best_j, best_d, best_delta = j, dist, shift
         if best_j >= 0:
             y = exceeding[best_j]
+            # the new place may be seen as several clusters (a face, a top): the others
+            # inside the moved box are part of it, and all of them say where it went
+            olo, ohi = index.lo[k] + best_delta - g, index.hi[k] + best_delta + g
+            parts = [z for jj, z in enumerate(exceeding) if jj != best_j and not z.used
+                     and (jj not in exc_in or exc_in[jj] == k)
+                     and float(_fit(z.lo, z.hi, olo, ohi)) >= p.fit]
+            if parts:
+                for z in parts:
+                    z.used = True
+                ulo = np.minimum.reduce([y.lo, *[z.lo for z in parts]])
+                uhi = np.maximum.reduce([y.hi, *[z.hi for z in parts]])
+                y = _Report(y.r, ulo, uhi, (ulo + uhi) / 2)
+                exceeding[best_j].used = True
+                best_delta = _shift(x, y, index.lo[k], index.hi[k], g)
             delta = best_delta
             if name in SLIDING_NAMES:
                 delta = np.array([delta[0], delta[1], 0.0])
@@ -443,7 +555,14 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             out.explained += 1
             continue
         thin = float(np.min((x.hi - x.lo)[:2])) <= p.structure_margin
-        ks = best(x, structure, p.structure_margin if thin else None)
+        face = _face_move(x, index, p, skip=moved | {k for _x, k in miss_obj})
+        if face is not None:
+            k, d = face
+            out.events.append(_event(EventKind.MOVED, x, source=source, stamp=stamp,
+                                     object_id=index.ids[k], name="box", delta=d))
+            continue
+        ks = best(x, structure, p.structure_margin) if thin else best(
+            x, structure, fit=p.structure_fit)
         if ks is not None:
             out.explained += 1  # a rack part's own surface (seen a little off, or nudged)
             continue
@@ -452,6 +571,12 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         if inside:
             out.events.append(_event(EventKind.EXTRA, x, source=source, stamp=stamp,
                                      name="box", parent=index.ids[inside[0]]))
+        elif float(x.lo[2]) > p.floor_gap and not any(
+                y is not x and float(y.lo[2]) < float(x.lo[2]) <= float(y.hi[2]) + g
+                and bool(np.all(np.minimum(x.hi[:2], y.hi[:2]) > np.maximum(x.lo[:2],
+                                                                            y.lo[:2])))
+                for y in exceeding):
+            out.explained += 1  # hangs in the air outside every rack: stands on nothing
         elif obstacles.size and bool(np.any(
                 np.all(x.lo - p.same_thing_gap <= index.hi[obstacles], axis=1)
                 & np.all(index.lo[obstacles] - p.same_thing_gap <= x.hi, axis=1))):

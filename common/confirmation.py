@@ -23,15 +23,18 @@ A track is confirmed (emitted once, as one merged :class:`ObjectEvent`) when
   no other live track about the same object has as much support (two robots telling
   different stories wait for more evidence),
 * the robots' estimates agree: move deltas within ``agree_tolerance`` of their median (the
-  merged event carries the median).
+  merged event carries the median), and a robot whose delta jumps by more than that from
+  one cycle to the next starts its count over (a move must be told the same way).
 
 A new-thing track within ``same_thing_gap`` of one already written is part of that thing
 (two clusters of one trolley) and not written again. A new-thing track whose position
 wanders more than ``person_motion`` is a **person** (or
 anything else that moves): it is emitted once as a ``PERSON`` event, for a notification,
 and never becomes an obstacle; a new thing is confirmed only while it stays within
-``still_radius`` of where it was first seen. Tracks without support for ``expire_seconds``
-are forgotten: a transient that never met the rules leaves no trace in the model.
+``still_radius`` of where its still window started: a thing seen more fully (its box grows
+over where it was) starts the window over there, one that slides off its earlier box waits.
+Tracks without support for ``expire_seconds`` are forgotten: a transient that never met the
+rules leaves no trace in the model.
 
 Time is sensor time (the reports' stamps), so a replay confirms exactly as the live run did.
 """
@@ -99,6 +102,9 @@ class Track:
     first_centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
     centre: np.ndarray = field(default_factory=lambda: np.zeros(3))
     wander: float = 0.0  # largest distance of the centre from where it was first seen
+    #: where the still window of a new thing started (its box), and how far it went since
+    anchor: tuple[np.ndarray, np.ndarray] | None = None
+    drift: float = 0.0
     size: np.ndarray = field(default_factory=lambda: np.zeros(3))
     volume: float = 0.0
     confidence: float = 0.0
@@ -169,11 +175,19 @@ class Confirmer:
             t.seen_by.add(robot)
             t.centre = c
             t.wander = max(t.wander, float(np.linalg.norm((c - t.first_centre)[:2])))
+            if t.kind in _SPATIAL:
+                self._follow(t, e, stamp)
             t.size = np.maximum(t.size, np.asarray(e.size, np.float64))
             t.volume = max(t.volume, e.volume)
             t.confidence = max(t.confidence, e.confidence)
             if e.delta is not None:
-                t.deltas[robot] = np.asarray(e.delta, np.float64)
+                d = np.asarray(e.delta, np.float64)
+                was = t.deltas.get(robot)
+                if was is not None and not t.emitted and float(
+                        np.linalg.norm(d - was)) > self.params.agree_tolerance:
+                    # the robot tells another move than last cycle: its story starts over
+                    t.observations, t.first_seen = 0, stamp
+                t.deltas[robot] = d
             if t.kind is EventKind.OBSTACLE and e.kind is EventKind.EXTRA:
                 t.kind, t.name = e.kind, e.name
         for key in seen:
@@ -199,6 +213,29 @@ class Confirmer:
         self._expire(stamp)
         return out
 
+    def _follow(self, t: Track, e: ObjectEvent, stamp: float) -> None:
+        """Keep a new thing's still window: its centre may leave ``still_radius`` of the
+        window's start only by growing over it (seen more fully: the first glimpse of a
+        trolley is a sliver of one face, 30 cm off its centre). Then the window starts over
+        there; a thing whose box slides off its earlier box drifts (and waits, or turns
+        into a person beyond ``person_motion``)."""
+        c = np.asarray(e.center, np.float64)
+        half = np.asarray(e.size, np.float64) / 2
+        lo, hi = c - half, c + half
+        if t.anchor is None:
+            t.anchor, t.drift = (lo, hi), 0.0
+            return
+        alo, ahi = t.anchor
+        d = float(np.linalg.norm((c - (alo + ahi) / 2)[:2]))
+        if d <= self.params.still_radius:
+            return
+        g = self.params.same_thing_gap
+        if bool(np.all(lo[:2] - g <= alo[:2]) and np.all(ahi[:2] <= hi[:2] + g)):
+            t.anchor, t.drift = (lo, hi), 0.0  # grew over where it was: still, seen more
+            t.observations, t.first_seen = 0, stamp
+        else:
+            t.drift = max(t.drift, d)
+
     def _maybe_emit(self, t: Track) -> ObjectEvent | None:
         p = self.params
         if t.emitted or not t.supporters:
@@ -207,7 +244,7 @@ class Confirmer:
             t.person = True
             t.emitted = True
             return self._event(t, EventKind.PERSON)
-        if t.kind in _SPATIAL and t.wander > p.still_radius:
+        if t.kind in _SPATIAL and t.drift > p.still_radius:
             return None  # not still, not (yet) clearly moving: wait
         if (t.observations < p.min_observations or t.last_seen - t.first_seen < p.min_seconds
                 or len(t.supporters) <= len(t.withdrawn)):

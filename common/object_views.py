@@ -11,7 +11,9 @@ its place.
 :func:`view_objects` counts, for each object box shrunk by ``shrink`` cells on every side (its
 interior: a face shifted by a cell stays out of it), the interior cells the target knows, the
 ones it has occupied, and the ones it has free while the model does not (unknown or occupied
-there): ``seen_through``. Association (`association`) asks for a good share seen through and
+there): ``seen_through``, overall and in the lower half of the interior's layers (a top
+surface read a cell or two low frees only the upper layers of a box that is there).
+Association (`association`) asks for a good share seen through, some of it low down, and
 an almost empty interior before it reports an object missing; without a view (no interior
 cell, or no view given) it decides from the change report alone, as before.
 
@@ -58,6 +60,9 @@ class ObjectView(BaseModel):
     occupied: int = Field(ge=0, description="of them occupied in the target")
     seen_through: int = Field(ge=0, description="of them free in the target and not known "
                               "free in the model")
+    low_cells: int | None = Field(None, ge=1, description="interior cells in the lower half "
+                                  "of its layers (None: not counted, an older sender)")
+    seen_through_low: int | None = Field(None, ge=0, description="of them seen through")
 
     @model_validator(mode="after")
     def _counts(self) -> ObjectView:
@@ -67,12 +72,32 @@ class ObjectView(BaseModel):
         if self.seen_through > self.known - self.occupied:
             raise ValueError(f"object view {self.id!r}: seen_through {self.seen_through} "
                              f"exceeds the free cells {self.known - self.occupied}")
+        if (self.low_cells is None) != (self.seen_through_low is None):
+            raise ValueError(f"object view {self.id!r}: low_cells and seen_through_low come "
+                             "together")
+        if self.low_cells is not None and self.seen_through_low is not None and not (
+                self.seen_through_low <= min(self.low_cells, self.seen_through)
+                and self.low_cells <= self.cells):
+            raise ValueError(f"object view {self.id!r}: need seen_through_low <= low_cells "
+                             f"<= cells and seen_through_low <= seen_through, got "
+                             f"{self.seen_through_low}, {self.low_cells}, {self.cells}, "
+                             f"{self.seen_through}")
         return self
 
     @property
     def seen_through_share(self) -> float:
         """Share of the interior the target sees through (0..1)."""
         return self.seen_through / self.cells
+
+    @property
+    def seen_through_low_share(self) -> float | None:
+        """Share of the lower half of the interior the target sees through (None when not
+        counted). An object really gone is seen through at every height the rays cross
+        it; a top surface read a cell or two low after a calibration error frees only the
+        upper layers."""
+        if self.low_cells is None or self.seen_through_low is None:
+            return None
+        return self.seen_through_low / self.low_cells
 
     @property
     def occupied_share(self) -> float:
@@ -155,9 +180,12 @@ def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
         ts = rasterize_states(pick_t(kmin, kmax), tthr, kmin, dims)
         known = int(np.count_nonzero(ts))
         occ = int(np.count_nonzero(ts == OCCUPIED))
-        through = int(np.count_nonzero((ts == FREE) & (ms != FREE)))
+        seen = (ts == FREE) & (ms != FREE)
+        low = seen[:, :, :max(int(dims[2]) // 2, 1)]  # the lower half of its layers
         out.append(ObjectView(id=oid, cells=int(np.prod(dims)), known=known, occupied=occ,
-                              seen_through=through))
+                              seen_through=int(np.count_nonzero(seen)),
+                              low_cells=int(low.size),
+                              seen_through_low=int(np.count_nonzero(low))))
     return out
 
 

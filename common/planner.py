@@ -67,22 +67,28 @@ class WorldModelParams(BaseModel):
 
     #: a missing / emptied object must be seen through and empty inside (ObjectView)
     seen_through: float = Field(0.22, ge=0.0, le=1.0)
+    seen_through_low: float = Field(0.02, ge=0.0, le=1.0)
     empty_ratio: float = Field(0.15, ge=0.0, le=1.0)
 
     #: a rack's registered shift that is a move (against the model map and its row), m
     shift_min: float = Field(0.027, gt=0.0)
+    #: clusters of one new thing: an unexplained cluster this close to a known obstacle is
+    #: more of it (association), a new-thing track this close to one written is part of it
+    #: (confirmation), m
+    same_thing_gap: float = Field(0.15, ge=0.0)
 
     def association(self) -> AssociationParams:
         return AssociationParams(margin=self.margin, fit=self.fit,
                                  seen_through=self.seen_through, empty_ratio=self.empty_ratio,
-                                 shift_min=self.shift_min)
+                                 seen_through_low=self.seen_through_low,
+                                 shift_min=self.shift_min, same_thing_gap=self.same_thing_gap)
 
     def confirmation(self) -> ConfirmationParams:
         return ConfirmationParams(
             min_observations=self.min_observations, min_seconds=self.min_seconds,
             expire_seconds=self.expire_seconds, person_motion=self.person_motion,
-            still_radius=self.still_radius, agree_tolerance=self.agree_tolerance)
-
+            still_radius=self.still_radius, agree_tolerance=self.agree_tolerance,
+            same_thing_gap=self.same_thing_gap)
 
 
 def _in_footprint(graph: SceneGraph, node_id: str, xy: tuple[float, float]) -> bool:

@@ -862,6 +862,32 @@ def _swap(scene: Scene, new: SceneObject) -> list[SceneObject]:
     return [new if o.id == new.id else o for o in scene.objects]
 
 
+#: what a pallet put down elsewhere keeps clear of every other object, m
+PALLET_CLEARANCE = 0.05
+
+
+def put_down_pallet(scene: Scene, pid: str, d: float, pallets: Sequence[str]
+              ) -> tuple[str, float, SceneObject]:
+    """Pallet ``pid`` moved by ``d`` along x onto free floor: a pallet is never put down
+    into another object. When ``d`` lands it in one, the other way (``-d``); when both do,
+    the next pallet (in ``pallets`` order) that has room. The rng is not drawn from again,
+    so sets where the first choice was free are unchanged."""
+    others = [o.id for o in scene.objects if o.kind in (
+        ObjectKind.PALLET, ObjectKind.RACK, ObjectKind.OBSTACLE, ObjectKind.WALL)]
+    order = [pid, *[q for q in pallets if q != pid]]
+    for cand in order:
+        p = scene.get(cand)
+        x, y, z = p.pose.xyz
+        for dd in (d, -d):
+            moved = p.model_copy(update={"pose": Pose(xyz=(round(x + dd, 5), y, z),
+                                                      rpy=p.pose.rpy)})
+            trial = _with(scene, "trial", _swap(scene, moved))
+            box = grow_box(object_box(trial, cand), PALLET_CLEARANCE)
+            if not any(_overlap(box, object_box(trial, o), 0.0) for o in others if o != cand):
+                return cand, dd, moved
+    raise RuntimeError("no pallet of the scene can be put down 0.4-0.6 m along x on free floor")
+
+
 def supermarket_situations(
     seed: int = 0, min_visible_px: int = MIN_VISIBLE_PX, views: int = VISIBILITY_VIEWS
 ) -> ScenarioSet:
@@ -894,10 +920,8 @@ def supermarket_situations(
     # pallets
     pallets = [o.id for o in base.of_kind(ObjectKind.PALLET)]
     pid = pick(pallets, px_pallets)
-    p = base.get(pid)
     d = float(rng.uniform(0.4, 0.6)) * (1 if rng.random() < 0.5 else -1)
-    x, y, z = p.pose.xyz
-    moved = p.model_copy(update={"pose": Pose(xyz=(round(x + d, 5), y, z), rpy=p.pose.rpy)})
+    pid, d, moved = put_down_pallet(base, pid, d, pallets)
     scenes["pallet-moved"] = _with(base, "pallet-moved", _swap(base, moved))
     notes["pallet-moved"] = [f"{pid} moved {d:+.2f} m along x"]
     sensors["pallet-moved"] = pallet_view
@@ -1034,6 +1058,7 @@ __all__ = [
     "Claims",
     "MIN_VISIBLE_PX",
     "NEGATIVE",
+    "PALLET_CLEARANCE",
     "POSITIVE",
     "RACK_PLAN",
     "SITUATIONS",
@@ -1050,6 +1075,7 @@ __all__ = [
     "make_pairs",
     "object_box",
     "open_set",
+    "put_down_pallet",
     "rack_lanes",
     "rack_protocol",
     "rack_scenarios",

@@ -11,6 +11,8 @@ driven through the situation scene as the live pipeline would see it (:func:`dri
   comparator and clusterer services do, and the World Model's racks are registered against
   the model map (:func:`~octodiff.common.object_shift.estimate_shifts`, as the comparator's
   ``fixed_file`` makes it do);
+* after the lap the robot stands still for ``settle_seconds`` and the cycles go on, at the
+  same period, on the final live map (a robot's services keep running when it parks);
 * each cycle's reports go to :func:`associate` with the World Model's current index and the
   other robots' boxes over the planner's robot trail (their poses up to that stamp, as the
   worldmodel service keeps them from ``pose`` messages), then to a :class:`Confirmer`;
@@ -35,6 +37,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import time
 import zlib
 from collections import Counter
@@ -103,6 +106,10 @@ class SituationConfig(BaseModel):
     odometry: bool = Field(False, description="raw odometry drift on both recordings "
                            "(False: the robot is localised, only its calibration error)")
     seed: int = Field(0, ge=0, description="seed of the sensor noise and pose errors")
+    settle_seconds: float = Field(
+        5.0, ge=0.0, description="after the lap the robot stands still this long, its "
+        "comparator still cycling on the final map (as a parked robot's services do): a "
+        "change seen in the lap's last seconds gets its min_seconds too")
 
     def intrinsics_obj(self) -> Intrinsics:
         return Intrinsics.kinect_vga() if self.intrinsics == "vga" else Intrinsics.kinect_qvga()
@@ -305,16 +312,10 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
     fixed, groups = parse_fixed(fixed_from_worldmodel(wm.graph))
     shift_cache = ShiftCache()  # the model map's side, made once for the drive
     live = OccupancyMap(cfg.resolution)
-    t0 = time.perf_counter()
-    for f in _frames(scene, sensor, cfg, cfg.frames, name or scene.name):
-        live.insert_depth_image(f.depth, f.intrinsics, f.believed_pose,
-                                max_range=cfg.max_range, fast=True)
-        if (f.index + 1) % cfg.cycle_frames and f.index != cfg.frames - 1:
-            continue
-        t1 = time.perf_counter()
-        out.render_s += t1 - t0
+
+    def cycle(stamp: float) -> None:
         cells = compare_maps(model, live, cp)
-        reports = cluster_changes(cells, cp, source=ROBOT, stamp=f.stamp)
+        reports = cluster_changes(cells, cp, source=ROBOT, stamp=stamp)
         views = view_touched(model, live, cells, planner.index().solid_boxes(), params=cp)
         shifts = estimate_shifts(model, live, fixed, groups=groups, cache=shift_cache)
         out.cycles += 1
@@ -322,14 +323,32 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
         if watch is not None and any(_overlaps(r, *watch) for r in reports):
             out.evidence_cycles += 1
         if on_cycle is not None:
-            on_cycle(f.stamp, reports)
+            on_cycle(stamp, reports)
         _record(out, planner.cycle(
-            ROBOT, f.stamp, reports, now=f.stamp,
-            robots=robot_boxes(scene, f.stamp, planner.params.robot_trail_seconds),
+            ROBOT, stamp, reports, now=stamp,
+            robots=robot_boxes(scene, stamp, planner.params.robot_trail_seconds),
             views=views, shifts=shifts), planner)
+
+    t0 = time.perf_counter()
+    last, period = 0.0, 0.0
+    for f in _frames(scene, sensor, cfg, cfg.frames, name or scene.name):
+        live.insert_depth_image(f.depth, f.intrinsics, f.believed_pose,
+                                max_range=cfg.max_range, fast=True)
+        if (f.index + 1) % cfg.cycle_frames and f.index != cfg.frames - 1:
+            continue
+        t1 = time.perf_counter()
+        out.render_s += t1 - t0
+        # the cycle period (the lap's last cycle may come after fewer frames)
+        period, last = max(period, f.stamp - last), f.stamp
+        cycle(f.stamp)
         t0 = time.perf_counter()
         out.compare_s += t0 - t1
     out.render_s += time.perf_counter() - t0
+    # the robot stands at the end of its lap; its comparator goes on cycling on the map
+    t1 = time.perf_counter()
+    for i in range(math.ceil(cfg.settle_seconds / period) if period > 0 else 0):
+        cycle(last + (i + 1) * period)
+    out.compare_s += time.perf_counter() - t1
     return out
 
 

@@ -113,8 +113,13 @@ def test_extra_box_in_a_rack_and_obstacle_in_the_aisle() -> None:
     assert [(e.kind, e.parent) for e in ev] == [(EventKind.EXTRA, "rack-1")]
     alo, ahi = box("aisle-south")
     c = (alo + ahi) / 2
-    ev = run([rep("exceeding", c - [0.3, 0.2, 0.5] + [0, 0, 0.5], c + [0.3, 0.2, 0.0])])
+    c[2] = 0.0  # on the floor
+    ev = run([rep("exceeding", c - [0.3, 0.2, 0.0], c + [0.3, 0.2, 0.9])])
     assert [e.kind for e in ev] == [EventKind.OBSTACLE]
+    # the same 0.5 m above the floor stands on nothing: no obstacle
+    res = associate([rep("exceeding", c - [0.3, 0.2, -0.5], c + [0.3, 0.2, 1.4])], IDX,
+                    source="r1", stamp=1.0)
+    assert res.events == [] and res.explained == 1
 
 
 def test_returned_robot_and_explained_reports() -> None:
@@ -212,6 +217,7 @@ def test_a_transient_never_enters_the_model() -> None:
 def test_a_moving_blob_is_a_person_and_a_still_one_an_obstacle() -> None:
     alo, ahi = box("aisle-south")
     c0 = (alo + ahi) / 2
+    c0[2] = 0.0  # on the floor
     conf = Confirmer(ConfirmationParams(min_observations=3, min_seconds=1.0))
     people, still = [], []
     for i in range(6):
@@ -230,6 +236,7 @@ def test_a_moving_blob_is_a_person_and_a_still_one_an_obstacle() -> None:
 def test_two_clusters_of_one_new_thing_are_written_once() -> None:
     alo, ahi = box("aisle-south")
     c = (alo + ahi) / 2
+    c[2] = 0.0  # on the floor
     # centres 0.6 m apart (two tracks), boxes 0.1 m apart (one trolley)
     a = rep("exceeding", c + [-0.8, -0.2, 0.0], c + [-0.1, 0.2, 0.9])
     b = rep("exceeding", c + [0.0, -0.2, 0.0], c + [0.3, 0.2, 0.9])

@@ -31,7 +31,7 @@ from octodiff.services.worldmodel import WorldModelReplica
 OCTODIFF = Path(sys.executable).parent / "octodiff"
 ENC = zenoh.Encoding(ZENOH_ENCODING)
 RES = 0.05
-BOX_MIN = np.array([1.0, 0.2, 0.5])
+BOX_MIN = np.array([1.0, 0.2, 0.05])  # on the floor: an obstacle stands on something
 BOX_CELLS = (6, 6, 6)  # a 0.3 m cube
 
 

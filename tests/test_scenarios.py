@@ -8,17 +8,19 @@ import numpy as np
 import pytest
 
 from octodiff.sim_feeds.scenarios import (
+    PALLET_CLEARANCE,
     SITUATIONS,
     ScenarioSet,
     Status,
     ground_truth,
     object_box,
     open_set,
+    put_down_pallet,
     rack_lanes,
     rack_protocol,
     supermarket_situations,
 )
-from octodiff.sim_feeds.scene import ObjectKind, Pose, Scene, lab_rack
+from octodiff.sim_feeds.scene import ObjectKind, Pose, Scene, lab_rack, supermarket
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +161,37 @@ def test_supermarket_situations_ground_truth() -> None:
     # the person's truth is its footprints over the recording, not one box
     walk = next(q for q in s.pairs if q.situation == "person-walking")
     assert len(next(e for e in walk.truth if e.kind == "person").boxes) > 10
+
+
+def test_a_moved_pallet_is_put_down_on_free_floor() -> None:
+    # supermarket(2): pallet-5 sits 0.28 m from pallet-4 and 0.24 m from pallet-6, so a move
+    # of 0.48 m either way would put it into a neighbour; another pallet is moved instead
+    base = supermarket(2)
+    pallets = [o.id for o in base.of_kind(ObjectKind.PALLET)]
+    others = [o.id for o in base.objects if o.kind in (
+        ObjectKind.PALLET, ObjectKind.RACK, ObjectKind.OBSTACLE, ObjectKind.WALL)]
+
+    def clear(pid: str, moved: object) -> bool:
+        scene = base.model_copy(update={"objects": [
+            moved if o.id == pid else o for o in base.objects]})
+        b = np.asarray(object_box(scene, pid))
+        b[:3] -= PALLET_CLEARANCE
+        b[3:] += PALLET_CLEARANCE
+        return all(not np.all(np.minimum(b[3:], np.asarray(object_box(scene, o))[3:])
+                              > np.maximum(b[:3], np.asarray(object_box(scene, o))[:3]))
+                   for o in others if o != pid)
+
+    pid, d, moved = put_down_pallet(base, "pallet-5", -0.4785, pallets)
+    assert pid != "pallet-5" and abs(d) == 0.4785 and clear(pid, moved)
+    assert moved.pose.xyz[0] == pytest.approx(base.get(pid).pose.xyz[0] + d, abs=1e-5)
+    # a free first choice is kept as drawn
+    def shifted(q: str, d: float) -> object:
+        x, y, z = base.get(q).pose.xyz
+        return base.get(q).model_copy(update={"pose": Pose(xyz=(x + d, y, z),
+                                                          rpy=base.get(q).pose.rpy)})
+
+    first = next(q for q in pallets if clear(q, shifted(q, 0.45)))
+    assert put_down_pallet(base, first, 0.45, pallets)[:2] == (first, 0.45)
 
 
 def test_set_folder_round_trip(tmp_path: Path) -> None:

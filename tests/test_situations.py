@@ -47,8 +47,20 @@ def cache(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_situations_end_as_the_right_object_updates(sset: ScenarioSet, cache: Path) -> None:
+    seen: dict[str, list[tuple[float, list[ChangeReport]]]] = {}
     results = {r.name: r for r in run_situations(
-        sset, COARSE, cache, ["pallet-moved", "box-missing", "pallet-missing"])}
+        sset, COARSE, cache, ["pallet-moved", "box-missing", "pallet-missing"],
+        on_cycle=lambda n, t, reps: seen.setdefault(n, []).append((t, reps)))}
+    # after the lap the robot stands: cycles go on at the same period on the final map
+    stamps = np.array([t for t, _ in seen["box-missing"]])
+    period = stamps[-1] - stamps[-2]
+    lap = sset.sensor_for(sset.pairs[0]).make(sset.scenes["base"]).duration
+    after = stamps[stamps > lap]
+    assert len(after) == int(np.ceil(COARSE.settle_seconds / period)) >= 2
+    np.testing.assert_allclose(np.diff(after), period, rtol=1e-6)
+    last = [r.model_dump(exclude={"stamp"}) for r in seen["box-missing"][-1][1]]
+    assert all([r.model_dump(exclude={"stamp"}) for r in reps] == last
+               for t, reps in seen["box-missing"] if t > lap)
     # the pallet put down out of its area: one move of that pallet by about the truth
     pm = results["pallet-moved"]
     pair = next(p for p in sset.pairs if p.situation == "pallet-moved")

@@ -1,0 +1,205 @@
+"""Moves read from partial evidence (association rules 4 and 6) and a new thing seen more
+fully while it is confirmed. Failure modes of the held-out situation seeds (docs/quality.md):
+the new place seen as two clusters, only one face of it seen, a box slid towards the aisle
+seen by its new front alone, a trolley first glimpsed as a sliver of one side."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from octodiff.common.association import WorldIndex, associate
+from octodiff.common.change_report import ChangeKind, ChangeReport
+from octodiff.common.confirmation import ConfirmationParams, Confirmer
+from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
+from octodiff.sim_feeds.world_model import sample_world_model
+
+G = sample_world_model()
+IDX = WorldIndex.of(G)
+
+
+def rep(kind: str, lo: object, hi: object, confidence: float = 0.9,
+        volume: float | None = None) -> ChangeReport:
+    a, b = np.asarray(lo, float), np.asarray(hi, float)
+    v = float(np.prod(b - a)) if volume is None else volume
+    return ChangeReport(kind=ChangeKind(kind), center=tuple((a + b) / 2),
+                        volume=v, bbox_min=tuple(a), bbox_max=tuple(b),
+                        cells=10, confidence=confidence)
+
+
+def box(oid: str) -> tuple[np.ndarray, np.ndarray]:
+    b = G.world_box(oid)
+    assert b is not None
+    return b
+
+
+def run(reports: list[ChangeReport]) -> list[ObjectEvent]:
+    return associate(reports, IDX, source="r1", stamp=1.0).events
+
+
+def test_a_new_place_seen_as_two_clusters_is_one_move_and_no_extra_box() -> None:
+    oid = "rack-1/L1/box-01"  # its lane runs along y
+    lo, hi = box(oid)
+    mid = (lo[0] + hi[0]) / 2
+    strip = rep("missing", lo, [hi[0], lo[1] + 0.2, hi[2]])
+    # the 20 cm it took beyond its old back end, as two clusters side by side
+    a = rep("exceeding", [lo[0], hi[1], lo[2]], [mid, hi[1] + 0.2, hi[2]])
+    b = rep("exceeding", [mid, hi[1], lo[2] + 0.04], [hi[0], hi[1] + 0.16, hi[2]])
+    ev = run([strip, a, b])
+    assert [(e.kind, e.object_id) for e in ev] == [(EventKind.MOVED, oid)]
+    assert ev[0].delta is not None
+    np.testing.assert_allclose(ev[0].delta, [0.0, 0.2, 0.0], atol=1e-9)
+
+
+def test_a_move_along_x_seen_by_one_face_has_no_sideways_part() -> None:
+    lo, hi = box("pallet-1")
+    d = -0.46
+    # the strip it uncovered (its surfaces seen free: 0.08 m^3 of cells) and, of its new
+    # place, only the front face
+    strip = rep("missing", [hi[0] + d, lo[1], lo[2]], hi, volume=0.08)
+    face = rep("exceeding", [lo[0] + d, lo[1], lo[2] + 0.1], [lo[0], lo[1] + 0.08, hi[2]],
+               volume=0.025)
+    ev = run([strip, face])
+    assert [(e.kind, e.object_id) for e in ev] == [(EventKind.MOVED, "pallet-1")]
+    assert ev[0].delta is not None
+    # the centres differ by ~0.48 m along y; the pallet did not move along y
+    np.testing.assert_allclose(ev[0].delta, [d, 0.0, 0.0], atol=1e-9)
+
+
+def test_a_box_slid_to_the_aisle_is_moved_by_its_new_front() -> None:
+    oid = "rack-1/evac/box-04"  # front box of its lane, facing the aisle (-y)
+    lo, hi = box(oid)
+    front = lo[1] - 0.15
+    face = rep("exceeding", [lo[0] - 0.02, front - 0.04, 1.54], [hi[0] + 0.01, front + 0.04,
+                                                                  hi[2]])
+    ev = run([face])
+    assert [(e.kind, e.object_id) for e in ev] == [(EventKind.MOVED, oid)]
+    assert ev[0].delta is not None
+    np.testing.assert_allclose(ev[0].delta, [0.0, -0.15, 0.0], atol=1e-9)
+    # a slab of another width there is a new box, not this one moved
+    other = rep("exceeding", [lo[0] + 0.1, front - 0.04, 1.54], [hi[0], front + 0.04, hi[2]])
+    assert [(e.kind, e.parent) for e in run([other])] == [(EventKind.EXTRA, "rack-1")]
+    # the same face 5 cm off is calibration error, not a move
+    near = rep("exceeding", [lo[0], lo[1] - 0.09, 1.54], [hi[0], lo[1] - 0.01, hi[2]])
+    assert all(e.kind is not EventKind.MOVED for e in run([near]))
+    # nor a slab as thick as a box
+    thick = rep("exceeding", [lo[0], front - 0.2, 1.54], [hi[0], front + 0.04, hi[2]])
+    assert all(e.kind is not EventKind.MOVED for e in run([thick]))
+
+
+def test_a_trolley_seen_more_fully_is_confirmed_one_sliding_away_is_not() -> None:
+    alo, ahi = box("aisle-south")
+    c = (alo + ahi) / 2
+    c[2] = 0.0  # on the floor
+    params = ConfirmationParams(min_observations=3, min_seconds=2.0)
+    # first a sliver of one side, then the whole trolley: its centre is 0.31 m off the
+    # sliver's, and its box holds the sliver
+    sliver = rep("exceeding", c + [-0.44, -0.16, 0.2], c + [-0.36, 0.16, 0.4], 0.4)
+    whole = [rep("exceeding", c + [-0.4, -0.45, 0.0], c + [0.15, 0.45, 0.9 + 0.01 * i], 0.4)
+             for i in range(4)]
+    conf = Confirmer(params)
+    out = conf.observe("r1", 0.0, run([sliver]))
+    for i, w in enumerate(whole):
+        out += conf.observe("r1", 1.0 + i, run([w]))
+    assert [e.kind for e in out] == [EventKind.OBSTACLE]
+    assert out[0].first_seen == 1.0  # its still window started where it was seen whole
+    # a blob of the same size that slides 0.3 m off its earlier box each cycle waits (and,
+    # beyond person_motion, is a person)
+    conf = Confirmer(params)
+    out = []
+    for i in range(5):
+        p = c + [0.3 * i, 0.0, 0.0]
+        out += conf.observe("r1", float(i), run([rep(
+            "exceeding", p - [0.1, 0.2, 0.0], p + [0.1, 0.2, 0.9 + 0.01 * i], 0.4)]))
+    assert [e.kind for e in out] == [EventKind.PERSON]
+
+
+def test_a_face_seen_free_and_a_slab_a_shelf_higher_are_no_slide() -> None:
+    oid = "rack-1/L2/box-02"
+    lo, hi = box(oid)
+    # its +x face seen free at a grazing angle, and a slab beside the rack at the height
+    # of the shelf above: 20 cm along x and 34 cm up, within the box's move radius in 3D
+    face = rep("missing", [hi[0] - 0.04, -1.1, 0.88], [hi[0] + 0.04, -0.6, 1.04])
+    above = rep("exceeding", [hi[0] + 0.12, -1.0, 1.32], [hi[0] + 0.2, -0.64, 1.40])
+    assert all(e.kind is not EventKind.MOVED for e in run([face, above]))
+    # the same slab at the box's own height is a slide along x
+    level = rep("exceeding", [hi[0] + 0.12, -1.0, 0.9], [hi[0] + 0.2, -0.64, 0.98])
+    ev = run([face, level])
+    assert [(e.kind, e.object_id) for e in ev] == [(EventKind.MOVED, oid)]
+
+
+def test_one_live_gap_joins_the_parts_of_a_new_thing() -> None:
+    from octodiff.common.planner import Planner, WorldModelParams
+    from octodiff.common.worldmodel import WorldModel
+
+    alo, ahi = box("aisle-south")
+    c = (alo + ahi) / 2
+    c[2] = 0.0
+    # two clusters of one trolley, 0.1 m apart, each its own track
+    a = rep("exceeding", c + [-0.8, -0.2, 0.0], c + [-0.1, 0.2, 0.9])
+    b = rep("exceeding", c + [0.0, -0.2, 0.0], c + [0.3, 0.2, 0.9])
+
+    def written(**kw: float) -> int:
+        planner = Planner(WorldModel(G.copy()), WorldModelParams(
+            min_observations=1, min_seconds=0.0, **kw))  # type: ignore[arg-type]
+        out = planner.cycle("r1", 1.0, [a, b], now=1.0)
+        out2 = planner.cycle("r1", 2.0, [a, b], now=2.0)
+        return sum(1 for u in out.updates + out2.updates
+                   if u.event is not None and u.event.kind is EventKind.OBSTACLE)
+
+    assert written() == 1
+    assert written(same_thing_gap=0.0) == 2  # the planner's one parameter: both places
+
+
+def test_a_box_put_on_the_inclined_top_level_is_an_extra_box() -> None:
+    # the evacuation slope's box is tall (an inclined board): a box put on it lies about
+    # 60 % inside it, and is still a box, not the board's surface
+    new_box = rep("exceeding", [-2.64, -0.70, 1.36], [-2.26, -0.10, 1.64])
+    assert [(e.kind, e.parent) for e in run([new_box])] == [(EventKind.EXTRA, "rack-1")]
+    # the board itself seen a few cm off is its surface
+    board = rep("exceeding", [-2.6, -1.1, 1.36], [-1.6, -0.2, 1.48])
+    res = associate([board], IDX, source="r1", stamp=1.0)
+    assert res.events == [] and res.explained == 1
+
+
+def test_what_rests_on_a_cluster_on_the_floor_is_an_obstacle_what_hangs_is_not() -> None:
+    alo, ahi = box("aisle-south")
+    c = (alo + ahi) / 2
+    c[2] = 0.0
+    low = rep("exceeding", c + [-0.3, -0.2, 0.08], c + [0.3, 0.2, 0.40])
+    high = rep("exceeding", c + [-0.3, -0.2, 0.40], c + [0.3, 0.25, 1.5])
+    assert [e.kind for e in run([low, high])] == [EventKind.OBSTACLE] * 2
+    assert run([high]) == []
+
+
+def test_a_move_needs_its_old_place_seen_through_and_told_the_same_way() -> None:
+    from octodiff.common.object_views import ObjectView
+
+    oid = "rack-1/L1/box-01"
+    lo, hi = box(oid)
+    strip = rep("missing", lo, [hi[0], lo[1] + 0.2, hi[2]])
+    new = rep("exceeding", [lo[0], hi[1], lo[2]], [hi[0], hi[1] + 0.2, hi[2]])
+
+    def moved(view: ObjectView | None) -> list[ObjectEvent]:
+        views = None if view is None else {oid: view}
+        return [e for e in associate([strip, new], IDX, source="r1", stamp=1.0,
+                                     views=views).events if e.kind is EventKind.MOVED]
+
+    through = ObjectView(id=oid, cells=200, known=120, occupied=60, seen_through=40)
+    nothing = ObjectView(id=oid, cells=200, known=0, occupied=0, seen_through=0)
+    assert len(moved(through)) == 1 and len(moved(None)) == 1
+    assert moved(nothing) == []  # nothing of its old place seen free: it is still there
+    # a robot whose move flips from +18 cm to -16 cm between cycles tells no move
+    ev = moved(through)[0]
+
+    def with_delta(d: float) -> ObjectEvent:
+        return ev.model_copy(update={"delta": (d, 0.0, 0.0)})
+
+    params = ConfirmationParams(min_observations=3, min_seconds=2.0)
+    conf = Confirmer(params)
+    flips = [conf.observe("r1", float(t), [with_delta(0.18 if t % 2 else -0.16)])
+             for t in range(8)]
+    assert not any(flips)
+    conf = Confirmer(params)
+    steady = [conf.observe("r1", float(t), [with_delta(0.18 + 0.01 * (t % 2))])
+              for t in range(4)]
+    assert [len(o) for o in steady] == [0, 0, 1, 0]
