@@ -39,10 +39,12 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    view must show a box's content seen through before it is ``EMPTIED`` (rule 3; not low
    down: the box's walls still hide the lower part of its inside).
 6. **New**: an exceeding report no object explains is, first, a box **moved** when it is a
-   slab no thicker than ``face_thickness`` spanning a present box's width and height in
-   front of its face, ``face_min_shift`` to ``move_radius`` off, in its rack (a box slid
-   towards the aisle shows only its new front: its old one is out of sight, nothing is
-   missing; a new box of exactly that width put right in front of it would read the same).
+   slab no thicker than ``face_thickness`` spanning a present box's width (``face_width``)
+   and height, parallel to one of its faces, ``face_min_shift`` to ``move_radius`` off, in
+   its rack (a box slid along its lane may show only a strip of its new place: its new
+   front, or the top of its new back end beyond the old one; the old place is hidden or
+   too thin to report. A new box of exactly that width put right next to it would read the
+   same).
    Otherwise (nor a rack part: a slab no thicker than ``structure_margin`` that close to
    one is its surface seen off, and so is a report ``structure_fit`` inside one) it is,
    inside a rack's box, an ``EXTRA`` box in that rack; elsewhere, reaching down to within
@@ -126,6 +128,9 @@ class AssociationParams(BaseModel):
     face_min_shift: float = Field(0.08, gt=0.0, description="a box seen moved by its face "
                                   "alone (rule 6) moved at least this far: a face a few cm "
                                   "off is calibration error, m")
+    face_width: float = Field(0.08, gt=0.0, description="how far each end of a face slab may "
+                              "lie from the box's sides: a cell of blur beyond an edge that "
+                              "sits anywhere in its cell, up to two 4 cm cells, m")
     face_thickness: float = Field(0.16, gt=0.0, description="thickest slab read as a box's "
                                   "face (the surface and the cells just behind it), m")
     seen_through: float = Field(0.22, ge=0.0, le=1.0, description="share of an object's "
@@ -278,11 +283,10 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, skip: set[in
                ) -> tuple[int, FloatArray] | None:
     """A box seen moved by its face alone (rule 6): exceeding slab ``x`` (at most
     ``face_thickness`` thick) that spans a present box's width (both ends within
-    ``margin``) and height range, parallel to the box's face at ``face_min_shift`` to
+    ``face_width``) and height range, parallel to the box's face at ``face_min_shift`` to
     ``move_radius`` in front of it, in the box's rack.
     A box slid along its lane towards the aisle shows only its new front; its old front is
     behind it, out of sight, so nothing is reported missing. Returns (box, delta)."""
-    g = p.margin
     ext = x.hi - x.lo
     a = int(np.argmin(ext[:2]))  # the slab's normal
     b = 1 - a
@@ -292,7 +296,8 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, skip: set[in
     if boxes.size == 0:
         return None
     lo, hi = index.lo[boxes], index.hi[boxes]
-    width = (np.abs(x.lo[b] - lo[:, b]) <= g) & (np.abs(x.hi[b] - hi[:, b]) <= g)
+    w = p.face_width
+    width = (np.abs(x.lo[b] - lo[:, b]) <= w) & (np.abs(x.hi[b] - hi[:, b]) <= w)
     zin = np.clip(np.minimum(x.hi[2], hi[:, 2]) - np.maximum(x.lo[2], lo[:, 2]), 0, None)
     height = zin >= 0.5 * max(float(ext[2]), 1e-9)
     c = float(x.c[a])

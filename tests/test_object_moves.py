@@ -6,6 +6,7 @@ seen by its new front alone, a trolley first glimpsed as a sliver of one side.""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from octodiff.common.association import WorldIndex, associate
 from octodiff.common.change_report import ChangeKind, ChangeReport
@@ -75,6 +76,17 @@ def test_a_box_slid_to_the_aisle_is_moved_by_its_new_front() -> None:
     assert [(e.kind, e.object_id) for e in ev] == [(EventKind.MOVED, oid)]
     assert ev[0].delta is not None
     np.testing.assert_allclose(ev[0].delta, [0.0, -0.15, 0.0], atol=1e-9)
+    # a cell of blur beyond one edge (6 cm past the side) is still its face
+    blur = rep("exceeding", [lo[0] - 0.02, front - 0.04, 1.54], [hi[0] + 0.06, front + 0.04,
+                                                                  hi[2]])
+    assert [(e.kind, e.object_id) for e in run([blur])] == [(EventKind.MOVED, oid)]
+    # a box slid back (room behind it): the top of its new back end, 12 cm beyond the old
+    blo, bhi = box("rack-1/L1/box-01")
+    back = rep("exceeding", [blo[0], bhi[1] + 0.08, bhi[2] - 0.12], [bhi[0], bhi[1] + 0.16,
+                                                                      bhi[2] + 0.04])
+    ev = run([back])
+    assert [(e.kind, e.object_id) for e in ev] == [(EventKind.MOVED, "rack-1/L1/box-01")]
+    assert ev[0].delta is not None and ev[0].delta[1] == pytest.approx(0.12)
     # a slab of another width there is a new box, not this one moved
     other = rep("exceeding", [lo[0] + 0.1, front - 0.04, 1.54], [hi[0], front + 0.04, hi[2]])
     assert [(e.kind, e.parent) for e in run([other])] == [(EventKind.EXTRA, "rack-1")]
