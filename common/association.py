@@ -279,14 +279,15 @@ def _shift(x: _Report, y: _Report, olo: FloatArray, ohi: FloatArray, tol: float
     return np.asarray(np.where(within, 0.0, one_side), np.float64)
 
 
-def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, skip: set[int]
-               ) -> tuple[int, FloatArray] | None:
-    """A box seen moved by its face alone (rule 6): exceeding slab ``x`` (at most
-    ``face_thickness`` thick) that spans a present box's width (both ends within
-    ``face_width``) and height range, parallel to the box's face at ``face_min_shift`` to
-    ``move_radius`` in front of it, in the box's rack.
-    A box slid along its lane towards the aisle shows only its new front; its old front is
-    behind it, out of sight, so nothing is reported missing. Returns (box, delta)."""
+def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, racks: set[str],
+               skip: set[int]) -> tuple[int, FloatArray] | None:
+    """A box seen moved by one strip of its new place (rule 6): exceeding slab ``x`` (at
+    most ``face_thickness`` thick) that spans a present box's width (both ends within
+    ``face_width``) and height range, parallel to one of the box's faces at
+    ``face_min_shift`` to ``move_radius`` beside it, in the box's rack (one of ``racks``,
+    those holding the slab's centre); boxes in ``skip`` are not considered. A box slid
+    along its lane may show only its new front, or the top of its new back end: its old
+    place is hidden or too thin to report. Returns (box, delta)."""
     ext = x.hi - x.lo
     a = int(np.argmin(ext[:2]))  # the slab's normal
     b = 1 - a
@@ -307,10 +308,7 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, skip: set[in
     best: tuple[int, float] | None = None  # (box, signed shift)
     for i in np.flatnonzero(ok).tolist():
         k = int(boxes[i])
-        rk = index.rack[k]
-        rack_k = index.ids.index(rk) if rk is not None else None
-        if k in skip or rack_k is None or not (
-                np.all(x.c >= index.lo[rack_k]) and np.all(x.c <= index.hi[rack_k])):
+        if k in skip or index.rack[k] not in racks:
             continue
         if best is None or abs(float(d[i])) < abs(best[1]):
             best = (k, float(d[i]))
@@ -492,13 +490,12 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
                     z.used = True
                 ulo = np.minimum.reduce([y.lo, *[z.lo for z in parts]])
                 uhi = np.maximum.reduce([y.hi, *[z.hi for z in parts]])
-                y = _Report(y.r, ulo, uhi, (ulo + uhi) / 2)
-                exceeding[best_j].used = True
+                y = _Report(y.r, ulo, uhi, (ulo + uhi) / 2)  # all of the new place
                 best_delta = _shift(x, y, index.lo[k], index.hi[k], g)
             delta = best_delta
             if name in SLIDING_NAMES:
                 delta = np.array([delta[0], delta[1], 0.0])
-            x.used = y.used = True
+            x.used = exceeding[best_j].used = True
             moves.append((k, x, y, delta))
     # rack nudged: several objects of one rack by the same small delta, or structure evidence
     by_rack: dict[str, list[FloatArray]] = {}
@@ -553,6 +550,8 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     out.unexplained_missing = sum(1 for x in missing if not x.used)
     # 6. new things
     obstacles = index.select(("obstacle",))
+    all_racks = index.select(("rack",), present=None)
+    reported = moved | {k for _x, k in miss_obj}  # boxes this cycle already told about
     for j, x in enumerate(exceeding):
         if x.used:
             continue
@@ -560,7 +559,10 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             out.explained += 1
             continue
         thin = float(np.min((x.hi - x.lo)[:2])) <= p.structure_margin
-        face = _face_move(x, index, p, skip=moved | {k for _x, k in miss_obj})
+        holds = all_racks[np.all((x.c >= index.lo[all_racks]) & (x.c <= index.hi[all_racks]),
+                                 axis=1)]  # the racks whose box holds its centre
+        face = _face_move(x, index, p, racks={index.ids[k] for k in holds.tolist()},
+                          skip=reported)
         if face is not None:
             k, d = face
             out.events.append(_event(EventKind.MOVED, x, source=source, stamp=stamp,
@@ -571,8 +573,7 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         if ks is not None:
             out.explained += 1  # a rack part's own surface (seen a little off, or nudged)
             continue
-        inside = [k for k in racks if bool(np.all(x.c >= index.lo[k]) and
-                                           np.all(x.c <= index.hi[k]))]
+        inside = [k for k in holds.tolist() if index.present[k]]
         if inside:
             out.events.append(_event(EventKind.EXTRA, x, source=source, stamp=stamp,
                                      name="box", parent=index.ids[inside[0]]))

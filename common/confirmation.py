@@ -216,9 +216,10 @@ class Confirmer:
     def _follow(self, t: Track, e: ObjectEvent, stamp: float) -> None:
         """Keep a new thing's still window: its centre may leave ``still_radius`` of the
         window's start only by growing over it (seen more fully: the first glimpse of a
-        trolley is a sliver of one face, 30 cm off its centre). Then the window starts over
-        there; a thing whose box slides off its earlier box drifts (and waits, or turns
-        into a person beyond ``person_motion``)."""
+        trolley is a sliver of one face, 30 cm off its centre; "over" allows
+        ``same_thing_gap`` of slack). Then the window starts over there; a thing whose box
+        slides off its earlier box drifts (and waits, or turns into a person beyond
+        ``person_motion``)."""
         c = np.asarray(e.center, np.float64)
         half = np.asarray(e.size, np.float64) / 2
         lo, hi = c - half, c + half

@@ -867,13 +867,14 @@ PALLET_CLEARANCE = 0.05
 
 
 def put_down_pallet(scene: Scene, pid: str, d: float, pallets: Sequence[str]
-              ) -> tuple[str, float, SceneObject]:
+                    ) -> tuple[str, float, SceneObject]:
     """Pallet ``pid`` moved by ``d`` along x onto free floor: a pallet is never put down
     into another object. When ``d`` lands it in one, the other way (``-d``); when both do,
     the next pallet (in ``pallets`` order) that has room. The rng is not drawn from again,
     so sets where the first choice was free are unchanged."""
-    others = [o.id for o in scene.objects if o.kind in (
-        ObjectKind.PALLET, ObjectKind.RACK, ObjectKind.OBSTACLE, ObjectKind.WALL)]
+    # the others stay where they are: their boxes once
+    others = {o.id: object_box(scene, o.id) for o in scene.objects if o.kind in (
+        ObjectKind.PALLET, ObjectKind.RACK, ObjectKind.OBSTACLE, ObjectKind.WALL)}
     order = [pid, *[q for q in pallets if q != pid]]
     for cand in order:
         p = scene.get(cand)
@@ -883,7 +884,7 @@ def put_down_pallet(scene: Scene, pid: str, d: float, pallets: Sequence[str]
                                                       rpy=p.pose.rpy)})
             trial = _with(scene, "trial", _swap(scene, moved))
             box = grow_box(object_box(trial, cand), PALLET_CLEARANCE)
-            if not any(_overlap(box, object_box(trial, o), 0.0) for o in others if o != cand):
+            if not any(_overlap(box, b, 0.0) for o, b in others.items() if o != cand):
                 return cand, dd, moved
     raise RuntimeError("no pallet of the scene can be put down 0.4-0.6 m along x on free floor")
 
