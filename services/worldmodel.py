@@ -26,7 +26,8 @@ would not change the model are rejected by the merge rule.
 :class:`WorldModelReplica` is the robot side: subscribe to the deltas, query the state,
 apply every delta that continues its revision; on a gap, or every ``poll_period`` (a robot
 cut off sees no gap until the next delta), it asks ``since=<its revision>`` -- what it
-missed, not the whole model.
+missed, not the whole model. Until its first sync has come (the planner not up yet, or not
+yet discovered by a peer that just joined) it asks every ``retry_period`` instead.
 """
 
 from __future__ import annotations
@@ -239,13 +240,17 @@ class WorldModelReplica:
     """
 
     def __init__(self, session: zenoh.Session, fleet: str, *, timeout: float = 3.0,
-                 poll_period: float = 5.0, model: WorldModel | None = None) -> None:
+                 poll_period: float = 5.0, retry_period: float = 0.5,
+                 model: WorldModel | None = None) -> None:
         """``model``: a copy kept from before (a robot that was cut off, or restarted with
-        its copy on disk): it catches up by ``since`` instead of a full reload."""
+        its copy on disk): it catches up by ``since`` instead of a full reload.
+        ``retry_period``: how often to ask until the first sync came (at most
+        ``poll_period``)."""
         self.session = session
         self.keys = WorldModelKeys(fleet)
         self.timeout = timeout
         self.poll_period = poll_period
+        self.retry_period = retry_period
         self.model = model if model is not None else WorldModel(fleet=fleet)
         self.resyncs = 0  # gap repairs by since-query
         self.full_syncs = 0
@@ -305,8 +310,19 @@ class WorldModelReplica:
                 self._cond.notify_all()
             return True
 
+    @property
+    def synced(self) -> bool:
+        """Whether the replica has had the planner's state (or started from a kept copy)."""
+        with self._cond:
+            return self._synced
+
+    def wait_synced(self, timeout: float = 5.0) -> bool:
+        with self._cond:
+            return self._cond.wait_for(lambda: self._synced, timeout)
+
     def _poll(self) -> None:
-        while not self._stop.wait(self.poll_period):
+        while not self._stop.wait(self.poll_period if self._synced
+                                  else min(self.retry_period, self.poll_period)):
             try:
                 self.sync()
             except Exception:  # the session may be closing

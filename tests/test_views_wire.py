@@ -130,9 +130,12 @@ def test_comparator_follows_the_planner_s_world_model(
             worldmodel_live=True, period=0.1, sync_on_start=False))
         with ServiceThread(comp):
             wait_alive(s, comp, timeout=10)
+            assert comp.objects is not None and comp.objects.replica is not None
+            # a peer that just joined may not see the planner's queryable at once: the
+            # replica retries until its first sync came
+            assert comp.objects.replica.wait_synced(timeout=10)
             s.put(rk.map_delta, encode(delta), encoding=ENC)
             cells = decode(got.get(timeout=15), InconsistentCellsMessage)
-            assert comp.objects is not None and comp.objects.replica is not None
             assert comp.objects.replica.full_syncs == 1
     sub.undeclare()
     assert [v.id for v in cells.views] == ["b1"]
