@@ -1,6 +1,8 @@
 """`octodiff calibrate ...`: the camera's pose on the arm's end effector from touched points
-(`solve`), picking points in a frame (`pick`), and the "no ghost" check of a calibration on an
-arm sweep (`check`). The maths is in :mod:`octodiff.common.calibration`."""
+(`solve`), picking points in a frame (`pick`), the "no ghost" check of a calibration on an
+arm sweep (`check`), and a mobile robot's camera mount against the site's model map
+(`mount`). The maths is in :mod:`octodiff.common.calibration` and
+:mod:`octodiff.common.mount_calibration`."""
 
 from __future__ import annotations
 
@@ -18,7 +20,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-app = typer.Typer(help="Hand-eye calibration of a wrist camera: solve, pick points, check.",
+app = typer.Typer(help="Camera calibration: a wrist camera's hand-eye (solve, pick points, "
+                  "check), a mobile robot's mount against the site map (mount).",
                   no_args_is_help=True)
 err = Console(stderr=True)
 
@@ -497,3 +500,113 @@ def check(
     typer.echo(json.dumps(out))
     if ghost:
         raise typer.Exit(GHOST_EXIT)
+
+
+# --------------------------------------------------------------------------------------------
+# mount
+# --------------------------------------------------------------------------------------------
+
+
+@app.command()
+def mount(
+    feed_path: Annotated[list[Path], typer.Argument(metavar="FEED",
+                                                    help="a recording (.mcap) of the robot "
+                                                         "driving through the site")],
+    model: Annotated[Path, typer.Option(help="the site's model map (.bt / .ot)")],
+    output: Annotated[Path | None, typer.Option(
+        "-o", "--output", help="write the corrected camera edge as a calibration file "
+        "(.yaml, for --calibration and the ingest service's calibration_file)")] = None,
+    calibration: Annotated[Path | None, typer.Option(help="the camera edge to start from "
+                                                          "(default: as recorded)")] = None,
+    robot: Annotated[str | None, typer.Option(help="the robot, when the recording holds "
+                                                   "several")] = None,
+    frames: Annotated[int, typer.Option(help="frames used, spread over the drive")] = 75,
+    pixel_stride: Annotated[int, typer.Option(help="every n-th pixel in each direction")] = 8,
+    max_range: Annotated[float, typer.Option(help="ignore points farther than this, m")] = 3.5,
+    translation: Annotated[bool, typer.Option(help="also fit the mount's translation (see "
+                                                   "docs: a cell centre's bias)")] = False,
+    quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
+) -> None:
+    """The camera's mount calibrated against the site's model map: the rotation (and, with
+    --translation, the offset) that puts the drive's frames, each at its recorded pose, best
+    onto the model's surfaces. Prints the correction as JSON; with -o, writes the corrected
+    camera edge. A drive that turns (several headings) fixes all three angles. Exit 0: a
+    correction; 1: refused (too few matches, or implausibly large); 2: bad input."""
+    from pydantic import ValidationError as PydanticError
+
+    from octodiff.common.calibration import CalibrationError, load_calibration, save_transform
+    from octodiff.common.frames import Transform, invert_transform, matrix_to_rpy
+    from octodiff.common.mount_calibration import (
+        ModelSurface,
+        MountFitParams,
+        View,
+        fit_mount,
+    )
+    from octodiff.common.occupancy_map import OccupancyMap
+    from octodiff.sim_feeds.world_clouds import FeedError, open_feed, select_frames
+
+    if frames < 1:
+        raise _fail(f"--frames must be >= 1, got {frames}")
+    try:
+        params = MountFitParams(stride=pixel_stride, max_range=max_range,
+                                fit_translation=translation)
+    except PydanticError as e:
+        raise _fail("; ".join(f"--{'-'.join(str(x) for x in r['loc'])}: {r['msg']}"
+                              for r in e.errors())) from None
+    try:
+        m = OccupancyMap.load(model)
+    except (OSError, ValueError) as e:  # OctomapFormatError is a ValueError
+        raise _fail(f"{model}: cannot read the model map: {e}") from None
+    views: list[View] = []
+    edge: tuple[str, str, F64, float] | None = None  # parent, sensor frame, matrix, stamp
+    try:
+        cal = load_calibration(calibration) if calibration is not None else None
+        with open_feed(feed_path, robot=robot, calibration=cal) as feed:
+            for wc in feed.frames(select_frames(feed.count, 1, frames),
+                                  pixel_stride=pixel_stride, max_range=max_range):
+                inv = invert_transform(wc.pose)
+                cam = wc.points.astype(np.float64) @ inv[:3, :3].T + inv[:3, 3]
+                views.append(View(np.ascontiguousarray(cam), wc.pose))
+                tree = getattr(feed, "tree", None)
+                if edge is None and tree is not None and wc.frame_id:
+                    parent = tree.parent_of(wc.frame_id)
+                    if parent is not None:
+                        edge = (parent, wc.frame_id, tree.lookup(parent, wc.frame_id,
+                                                                 wc.stamp), wc.stamp)
+    except (CalibrationError, FeedError) as e:
+        raise _fail(str(e)) from None
+    if not views:
+        raise _fail(f"{', '.join(map(str, feed_path))}: no frame could be placed")
+    pts = np.concatenate([v.world_from_camera[:3, :3] @ v.points.T
+                          + v.world_from_camera[:3, 3:4] for v in views], axis=1)
+    pad = 0.3  # the model around what the drive saw
+    try:
+        surface = ModelSurface.of(m, pts.min(axis=1) - pad, pts.max(axis=1) + pad, params)
+    except ValueError as e:
+        raise _fail(f"{model}: {e}") from None
+    fit = fit_mount(surface, views, params)
+    out: dict[str, Any] = {
+        "feed": [str(p) for p in feed_path], "model": str(model), "frames": len(views),
+        "applied": fit.applied, "reason": fit.reason, "partners": fit.partners,
+        "rms_before_mm": round(fit.rms_before * 1000, 2),
+        "rms_after_mm": round(fit.rms_after * 1000, 2),
+        "correction": {"translation_mm": [round(float(v) * 1000, 2)
+                                          for v in fit.correction[:3, 3]],
+                       "rpy_deg": [round(float(v), 4) + 0.0 for v in
+                                   np.degrees(matrix_to_rpy(fit.correction[:3, :3]))]},
+    }
+    if not quiet:
+        err.print(fit.describe())
+    if fit.applied and output is not None:
+        if edge is None:
+            raise _fail("the feed has no frame tree edge for its camera: nothing to correct "
+                        "(data sets on disk carry their own poses)")
+        parent, child, mat, _stamp = edge
+        t = Transform.from_matrix(parent, child, 0.0, mat @ fit.correction)
+        save_transform(output, t, "camera mount calibrated against a model map (octodiff "
+                       "calibrate mount)", residual_rms_mm=round(fit.rms_after * 1000, 3),
+                       observations=fit.partners)
+        out["output"] = str(output)
+    typer.echo(json.dumps(out))
+    if not fit.applied:
+        raise typer.Exit(1)

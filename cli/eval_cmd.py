@@ -212,6 +212,9 @@ def situations_command(
     seed: Annotated[int, typer.Option(help="seed of the situations and of sensor noise")] = 0,
     settle: Annotated[float, typer.Option(help="seconds the robot stands still after its "
                                           "lap, its comparator still cycling")] = 5.0,
+    mount_calibration: Annotated[bool, typer.Option(
+        help="calibrate the camera mount against the model map before each drive (off: "
+        "map with the recording's calibration error)")] = True,
     quiet: Annotated[bool, typer.Option("--quiet", "-q")] = False,
 ) -> None:
     """Drive the robot through every supermarket situation as the live pipeline would (live
@@ -238,7 +241,7 @@ def situations_command(
     try:
         cfg = SituationConfig(resolution=resolution, frames=frames, cycle_frames=cycle_frames,
                               intrinsics=intrinsics, odometry=odometry, seed=seed,
-                              settle_seconds=settle)
+                              settle_seconds=settle, mount_calibration=mount_calibration)
     except ValidationError as e:
         raise _fail(summarize_validation_error(e)) from None
     t0 = time.perf_counter()
@@ -261,7 +264,8 @@ def situations_command(
     summary = (f"{ok}/{len(results)} correct, {false} false update(s); resolution "
                f"{resolution:g} m, {frames} {intrinsics.upper()} frames per drive, a cycle "
                f"every {cycle_frames} frames, {'raw odometry' if odometry else 'localised'}, "
-               f"{settle:g} s standing after the lap; {total:.0f} s")
+               f"{settle:g} s standing after the lap, mount "
+               f"{'calibrated' if mount_calibration else 'as recorded'}; {total:.0f} s")
     if markdown:
         typer.echo(markdown_table(results))
         typer.echo("")

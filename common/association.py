@@ -46,13 +46,16 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    too thin to report. A new box of exactly that width put right next to it would read the
    same).
    Otherwise (nor a rack part: a slab no thicker than ``structure_margin`` that close to
-   one is its surface seen off, and so is a report ``structure_fit`` inside one) it is,
+   one of a part's faces across its thin axis is that part's surface seen off, and so is a
+   report ``structure_fit`` inside one) it is,
    inside a rack's box, an ``EXTRA`` box in that rack; elsewhere, reaching down to within
    ``floor_gap`` of the floor or resting on another exceeding report (what hangs in the air
    stands on nothing: a surface seen between two racks), an ``OBSTACLE`` candidate (the
    confirmer turns a candidate that moves into a ``PERSON``); outside racks, within
    ``same_thing_gap`` of a known obstacle, it is more of that obstacle (one trolley seen as
-   two clusters).
+   two clusters). A cycle's extra boxes in one rack within ``same_thing_gap`` of each other
+   are one box, and its obstacles within ``same_thing_gap`` one obstacle while together no
+   wider than ``obstacle_max_size`` (one thing seen in parts; a walker's trail is longer).
 
 Missing reports that fit nothing or the old place of an object whose move was accepted, and
 exceeding reports inside a present solid without a missing partner, are explained already
@@ -117,6 +120,10 @@ class AssociationParams(BaseModel):
                                  "(not a thin slab) inside a rack part's box that makes it "
                                  "the part's surface: an inclined board's box is tall, and "
                                  "a box put on it is half inside it")
+    obstacle_max_size: float = Field(1.0, gt=0.0, description="a cycle's obstacle clusters "
+                                     "within same_thing_gap of each other are one obstacle "
+                                     "while together they span at most this horizontally "
+                                     "(a trolley's two sides; not a walker's trail), m")
     floor_gap: float = Field(0.3, ge=0.0, description="an obstacle stands on the floor (z 0 "
                              "of the site frame): an unexplained cluster outside the racks "
                              "whose bottom is higher than this is no obstacle (a surface "
@@ -568,8 +575,8 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             out.events.append(_event(EventKind.MOVED, x, source=source, stamp=stamp,
                                      object_id=index.ids[k], name="box", delta=d))
             continue
-        ks = best(x, structure, p.structure_margin) if thin else best(
-            x, structure, fit=p.structure_fit)
+        ks = best(x, _along_a_face(x, index, structure, p.structure_margin),
+                  p.structure_margin) if thin else best(x, structure, fit=p.structure_fit)
         if ks is not None:
             out.explained += 1  # a rack part's own surface (seen a little off, or nudged)
             continue
@@ -590,6 +597,73 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         else:
             out.events.append(_event(EventKind.OBSTACLE, x, source=source, stamp=stamp,
                                      name="obstacle"))
+    out.events = _join(out.events, EventKind.EXTRA, p.same_thing_gap)
+    out.events = _join(out.events, EventKind.OBSTACLE, p.same_thing_gap, p.obstacle_max_size)
+    return out
+
+
+def _join(events: list[ObjectEvent], kind: EventKind, gap: float,
+          max_size: float | None = None) -> list[ObjectEvent]:
+    """One event per new thing: a cycle's ``kind`` events (in one rack, for extra boxes)
+    within ``gap`` of each other are one thing seen in parts (a new box's two ends, a
+    trolley's two sides with its open middle seen through), as long as the joined box
+    stays within ``max_size`` horizontally (a walker's trail of blobs does not). Apart, a
+    track would jump between them and never hold still."""
+    idx = [i for i, e in enumerate(events) if e.kind is kind]
+    if len(idx) < 2:
+        return events
+    lo = np.array([np.subtract(events[i].center, np.divide(events[i].size, 2)) for i in idx])
+    hi = np.array([np.add(events[i].center, np.divide(events[i].size, 2)) for i in idx])
+    groups = [[a] for a in range(len(idx))]
+    merged = True
+    while merged:  # join pairs of groups until none is left to join
+        merged = False
+        for a in range(len(groups)):
+            for b in range(a + 1, len(groups)):
+                ga, gb = groups[a], groups[b]
+                if any(events[idx[u]].parent != events[idx[v]].parent for u in ga for v in gb):
+                    continue
+                near = any(bool(np.all((lo[u] - gap <= hi[v]) & (lo[v] - gap <= hi[u])))
+                           for u in ga for v in gb)
+                span = hi[ga + gb].max(axis=0) - lo[ga + gb].min(axis=0)
+                if near and (max_size is None or float(span[:2].max()) <= max_size):
+                    groups[a] = ga + gb
+                    del groups[b]
+                    merged = True
+                    break
+            if merged:
+                break
+    if len(groups) == len(idx):
+        return events
+    # each group in the place of its first member; a thing seen whole is passed on as it
+    # came (the confirmer compares a cycle's evidence with the last one exactly)
+    at = {idx[min(g)]: g for g in groups}
+    out = []
+    for i, e in enumerate(events):
+        g = at.get(i)
+        if e.kind is not kind or (g is not None and len(g) == 1):
+            out.append(e)
+        elif g is not None:
+            jlo, jhi = lo[g].min(axis=0), hi[g].max(axis=0)
+            c, sz = (jlo + jhi) / 2, jhi - jlo
+            out.append(e.model_copy(update={
+                "center": (float(c[0]), float(c[1]), float(c[2])),
+                "size": (float(sz[0]), float(sz[1]), float(sz[2])),
+                "volume": float(sum(events[idx[m]].volume for m in g)),
+                "confidence": max(events[idx[m]].confidence for m in g)}))
+    return out
+
+
+def _along_a_face(x: _Report, index: WorldIndex, parts: npt.NDArray[np.intp], margin: float
+                  ) -> npt.NDArray[np.intp]:
+    """The ``parts`` one of whose faces across the slab ``x``'s thin horizontal axis lies
+    within ``margin`` of it: only there can ``x`` be that part's own surface seen a little
+    off (a box's face standing on a shelf, in the middle of the shelf's depth, is not the
+    shelf)."""
+    a = int(np.argmin((x.hi - x.lo)[:2]))
+    lo, hi = index.lo[parts, a], index.hi[parts, a]
+    near = (np.abs(lo - x.c[a]) <= margin) | (np.abs(hi - x.c[a]) <= margin)
+    out: npt.NDArray[np.intp] = parts[near]
     return out
 
 

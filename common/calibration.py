@@ -69,6 +69,7 @@ __all__ = [
     "rigid_fit",
     "rotation_angle_deg",
     "save_calibration",
+    "save_transform",
     "solve_hand_eye",
     "surface_smear",
 ]
@@ -481,21 +482,30 @@ def save_calibration(path: str | Path, result: HandEyeResult, parent: str = "ee"
                      child: str = "camera") -> CalibrationFile:
     """Write ``result`` as a :class:`CalibrationFile` (atomically: a failed write leaves any
     earlier file as it was)."""
-    t = result.transform(parent, child)
+    return save_transform(path, result.transform(parent, child),
+                          "hand-eye calibration (octodiff calibrate solve)",
+                          residual_rms_mm=round(result.rms * 1000, 3),
+                          residual_max_mm=round(result.max * 1000, 3),
+                          observations=result.observations)
+
+
+def save_transform(path: str | Path, transform: Transform, how: str,
+                   **residuals: float | int | None) -> CalibrationFile:
+    """Write ``transform`` as a :class:`CalibrationFile` headed ``# parent -> child <how>``
+    (atomically); ``residuals``: its ``residual_*`` / ``observations`` fields."""
+    t = transform
     q = tuple(round(v, 9) for v in t.rotation)
     # rpy is derived from the rounded quaternion, so the two agree when read back
     rpy = np.degrees(matrix_to_rpy(quat_to_matrix(q)))
     f = CalibrationFile.model_validate({
-        "parent": parent, "child": child,
+        "parent": t.parent, "child": t.child,
         "translation": [round(v, 7) for v in t.translation], "rotation": q,
         "rpy_deg": [round(float(v), 6) + 0.0 for v in rpy],  # + 0.0: no "-0.0"
-        "residual_rms_mm": round(result.rms * 1000, 3),
-        "residual_max_mm": round(result.max * 1000, 3),
-        "observations": result.observations,
+        **residuals,
     })
     p = Path(path)
     tmp = p.with_name(p.name + ".tmp")
-    head = f"# {parent} -> {child} hand-eye calibration (octodiff calibrate solve)\n"
+    head = f"# {t.parent} -> {t.child} {how}\n"
     tmp.write_text(head + yaml.safe_dump(
         {k: list(v) if isinstance(v, tuple) else v for k, v in f.model_dump().items()},
         sort_keys=False, default_flow_style=None))

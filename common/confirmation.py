@@ -32,7 +32,8 @@ wanders more than ``person_motion`` is a **person** (or
 anything else that moves): it is emitted once as a ``PERSON`` event, for a notification,
 and never becomes an obstacle; a new thing is confirmed only while it stays within
 ``still_radius`` of where its still window started: a thing seen more fully (its box grows
-over where it was) starts the window over there, one that slides off its earlier box waits.
+over where it was) moves the window there and keeps its observations (the glimpses were of
+it), one that slides off its earlier box waits.
 Tracks without support for ``expire_seconds`` are forgotten: a transient that never met the
 rules leaves no trace in the model.
 
@@ -164,8 +165,9 @@ class Confirmer:
             elif not t.supporters and not t.emitted:
                 # every robot had stopped seeing it: a flicker starts over
                 t.observations, t.first_seen = 0, stamp
-            evidence.setdefault(key, set()).add(
-                (round(e.volume, 9), round(e.confidence, 4), e.size))
+            evidence.setdefault(key, set()).add(  # rounded: the same report, not its noise
+                (round(e.volume, 9), round(e.confidence, 4),
+                 (round(e.size[0], 6), round(e.size[1], 6), round(e.size[2], 6))))
             if e.confidence >= self.params.certain:
                 certain.add(key)
             seen.add(key)
@@ -217,9 +219,9 @@ class Confirmer:
         """Keep a new thing's still window: its centre may leave ``still_radius`` of the
         window's start only by growing over it (seen more fully: the first glimpse of a
         trolley is a sliver of one face, 30 cm off its centre; "over" allows
-        ``same_thing_gap`` of slack). Then the window starts over there; a thing whose box
-        slides off its earlier box drifts (and waits, or turns into a person beyond
-        ``person_motion``)."""
+        ``same_thing_gap`` of slack). Then the window moves there, its observations kept; a
+        thing whose box slides off its earlier box drifts (and waits, or turns into a person
+        beyond ``person_motion``)."""
         c = np.asarray(e.center, np.float64)
         half = np.asarray(e.size, np.float64) / 2
         lo, hi = c - half, c + half
@@ -233,7 +235,6 @@ class Confirmer:
         g = self.params.same_thing_gap
         if bool(np.all(lo[:2] - g <= alo[:2]) and np.all(ahi[:2] <= hi[:2] + g)):
             t.anchor, t.drift = (lo, hi), 0.0  # grew over where it was: still, seen more
-            t.observations, t.first_seen = 0, stamp
         else:
             t.drift = max(t.drift, d)
 

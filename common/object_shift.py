@@ -73,7 +73,7 @@ from octodiff.common.octree_keys import KEY_OFFSET, MAX_KEY, TREE_DEPTH
 from octodiff.common.sensor_model import logodds
 
 __all__ = ["Box", "ObjectShift", "ShiftCache", "ShiftParams", "estimate_shift",
-           "estimate_shifts", "parse_fixed"]
+           "estimate_shifts", "occupied_keys", "parse_fixed"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
@@ -185,7 +185,7 @@ def _threshold(m: MapLike, p: ShiftParams) -> float:
     return float(logodds(p.occupancy_threshold))
 
 
-def _occupied_keys(m: MapLike, kmin: I64, kmax: I64, threshold: float) -> I64:
+def occupied_keys(m: MapLike, kmin: I64, kmax: I64, threshold: float) -> I64:
     """Finest-cell keys (N, 3) of the occupied cells of ``m`` in the key box [kmin, kmax]
     (a pruned leaf gives each of its cells inside the box)."""
     kmin = np.clip(kmin, 0, MAX_KEY)
@@ -576,7 +576,7 @@ def _model_cells(model: MapLike, parsed: Sequence[tuple[str, Box]], res: float,
     lo_all = np.min([k[2] for k in keyboxes], axis=0) - grow
     hi_all = np.max([k[3] for k in keyboxes], axis=0) + grow
     # cells of the model around all boxes, fetched once (per box it would repeat the work)
-    mkeys = _by_x(_occupied_keys(model, lo_all, hi_all, _threshold(model, p)))
+    mkeys = _by_x(occupied_keys(model, lo_all, hi_all, _threshold(model, p)))
     mx = mkeys[:, 0].copy()
     racks = []
     for oid, center, kmin, kmax in keyboxes:

@@ -12,7 +12,10 @@ its place.
 interior: a face shifted by a cell stays out of it), the interior cells the target knows, the
 ones it has occupied, and the ones it has free while the model does not (unknown or occupied
 there): ``seen_through``, overall and in the lower half of the interior's layers (a top
-surface read a cell or two low frees only the upper layers of a box that is there).
+surface read a cell or two low frees only the upper layers of a box that is there). In the
+interior's bottom layer a target cell counts as occupied only where the model's is too: the
+shelf board under a box that is gone, seen a cell high, would otherwise fill a fifth of a
+box's interior.
 Association (`association`) asks for a good share seen through, some of it low down, and
 an almost empty interior before it reports an object missing; without a view (no interior
 cell, or no view given) it decides from the change report alone, as before.
@@ -57,7 +60,8 @@ class ObjectView(BaseModel):
     id: str = Field(min_length=1, max_length=256)
     cells: int = Field(ge=1, description="interior cells (the box shrunk by `shrink` cells)")
     known: int = Field(ge=0, description="of them known in the target")
-    occupied: int = Field(ge=0, description="of them occupied in the target")
+    occupied: int = Field(ge=0, description="of them occupied in the target (in the bottom "
+                          "layer: where the model's cell is occupied too)")
     seen_through: int = Field(ge=0, description="of them free in the target and not known "
                               "free in the model")
     low_cells: int | None = Field(None, ge=1, description="interior cells in the lower half "
@@ -179,7 +183,11 @@ def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
         ms = rasterize_states(pick_m(kmin, kmax), mthr, kmin, dims)
         ts = rasterize_states(pick_t(kmin, kmax), tthr, kmin, dims)
         known = int(np.count_nonzero(ts))
-        occ = int(np.count_nonzero(ts == OCCUPIED))
+        occ_t = ts == OCCUPIED
+        # the bottom layer counts only where the model had it occupied too: a support
+        # seen a cell high (under a gone box, the shelf board) is not the object
+        occ_t[:, :, 0] &= ms[:, :, 0] == OCCUPIED
+        occ = int(np.count_nonzero(occ_t))
         seen = (ts == FREE) & (ms != FREE)
         low = seen[:, :, :max(int(dims[2]) // 2, 1)]  # the lower half of its layers
         out.append(ObjectView(id=oid, cells=int(np.prod(dims)), known=known, occupied=occ,

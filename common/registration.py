@@ -17,12 +17,12 @@ fraction ``>= min_fitness`` and a correction within ``max_translation`` / ``max_
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
 
+from octodiff.common.calibration import rotation_angle_deg
 from octodiff.common.leaves import LeafSet
 from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.octree_keys import KEY_OFFSET, TREE_DEPTH
@@ -50,8 +50,7 @@ class Alignment:
 
     @property
     def rotation_deg(self) -> float:
-        c = (float(np.trace(self.transform[:3, :3])) - 1.0) / 2.0
-        return math.degrees(math.acos(min(max(c, -1.0), 1.0)))
+        return rotation_angle_deg(self.transform[:3, :3])
 
     @staticmethod
     def identity(reason: str = "", points: tuple[int, int] = (0, 0)) -> Alignment:

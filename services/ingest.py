@@ -66,7 +66,8 @@ class IngestSettings(ServiceSettings):
     pending_frames: int = Field(64, ge=0, le=10_000)
     pending_timeout: float = Field(1.0, gt=0)
     queue_size: int = Field(256, ge=1, le=1_000_000)
-    #: a hand-eye calibration file (`octodiff calibrate solve`): its edge (``ee -> camera``)
+    #: a calibration file (`octodiff calibrate solve`, or `calibrate mount` for a mobile
+    #: robot's camera against the site map): its edge (``ee -> camera``, ``mast -> camera``)
     #: is a static transform that replaces the one the robot broadcasts on ``tf``
     calibration_file: Path | None = None
     #: publish the robot's base pose (``pose``) at most every this many seconds (0: never)

@@ -53,6 +53,12 @@ from pydantic import BaseModel, ConfigDict, Field
 from octodiff.common.camera import Intrinsics
 from octodiff.common.change_detection import cluster_changes, compare_maps
 from octodiff.common.change_report import ChangeReport, ComparisonParams
+from octodiff.common.mount_calibration import (
+    ModelSurface,
+    MountFit,
+    fit_mount,
+    view_points,
+)
 from octodiff.common.object_shift import ShiftCache, estimate_shifts, parse_fixed
 from octodiff.common.object_views import view_touched
 from octodiff.common.occupancy_map import OccupancyMap
@@ -106,6 +112,11 @@ class SituationConfig(BaseModel):
     odometry: bool = Field(False, description="raw odometry drift on both recordings "
                            "(False: the robot is localised, only its calibration error)")
     seed: int = Field(0, ge=0, description="seed of the sensor noise and pose errors")
+    mount_calibration: bool = Field(
+        True, description="calibrate the robot's camera mount against the model map "
+        "(:func:`~octodiff.common.mount_calibration.fit_mount`, rotation) from the "
+        "recording's own frames before the drive, as a robot calibrated once on its site "
+        "would be (False: the drive maps with the mount's calibration error)")
     settle_seconds: float = Field(
         5.0, ge=0.0, description="after the lap the robot stands still this long, its "
         "comparator still cycling on the final map (as a parked robot's services do): a "
@@ -265,6 +276,8 @@ class SituationRun:
     reports_max: int = 0
     compare_s: float = 0.0
     render_s: float = 0.0
+    #: the mount calibration the drive mapped with (None: ``mount_calibration`` off)
+    mount: MountFit | None = None
 
 
 def _overlaps(r: ChangeReport, lo: F64, hi: F64) -> bool:
@@ -295,15 +308,38 @@ def robot_boxes(scene: Scene, t: float, trail: float = 10.0
     return out
 
 
+@dataclass(frozen=True)
+class _Shot:
+    """What the drive keeps of a rendered frame: the depth image at the believed pose."""
+
+    index: int
+    stamp: float
+    depth: npt.NDArray[np.uint16]
+    intrinsics: Intrinsics
+    pose: F64  # world-from-camera as the robot believes it
+
+    def corrected(self, correction: F64) -> _Shot:
+        return _Shot(self.index, self.stamp, self.depth, self.intrinsics,
+                     self.pose @ correction)
+
+
+def _region(search_region: Sequence[float] | None) -> tuple[F64, F64] | tuple[()]:
+    if search_region is None:
+        return ()
+    a = np.asarray(search_region, np.float64)
+    return a[:3], a[3:]
+
+
 def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
           cfg: SituationConfig, search_region: Sequence[float] | None = None,
           watch: tuple[F64, F64] | None = None, name: str | None = None,
           params: WorldModelParams | None = None,
-          on_cycle: Callable[[float, list[ChangeReport]], None] | None = None
-          ) -> SituationRun:
+          on_cycle: Callable[[float, list[ChangeReport]], None] | None = None,
+          surface: ModelSurface | None = None) -> SituationRun:
     """Drive ``sensor`` through ``scene`` against ``model``, updating ``wm`` (see the module
     docstring). ``watch``: a world box whose overlapping reports are counted as evidence;
-    ``on_cycle(stamp, reports)`` sees every cycle's reports."""
+    ``on_cycle(stamp, reports)`` sees every cycle's reports; ``surface``: the model's
+    :class:`ModelSurface` for the mount calibration, if made before."""
     cp = ComparisonParams(search_region=None if search_region is None
                           else SearchRegion.model_validate(list(search_region)))
     out = SituationRun()
@@ -330,9 +366,19 @@ def drive(model: OccupancyMap, scene: Scene, sensor: SensorSpec, wm: WorldModel,
             views=views, shifts=shifts), planner)
 
     t0 = time.perf_counter()
+    frames = [_Shot(f.index, f.stamp, f.depth, f.intrinsics, f.believed_pose)
+              for f in _frames(scene, sensor, cfg, cfg.frames, name or scene.name)]
+    if cfg.mount_calibration:
+        # the robot's mount as calibrated against the site's map (rotation only: see
+        # MountFitParams.fit_translation)
+        if surface is None:
+            surface = ModelSurface.of(model, *_region(search_region))
+        out.mount = fit_mount(surface, (view_points(f.depth, f.intrinsics, f.pose)
+                                        for f in frames))
+        frames = [f.corrected(out.mount.correction) for f in frames]
     last, period = 0.0, 0.0
-    for f in _frames(scene, sensor, cfg, cfg.frames, name or scene.name):
-        live.insert_depth_image(f.depth, f.intrinsics, f.believed_pose,
+    for f in frames:
+        live.insert_depth_image(f.depth, f.intrinsics, f.pose,
                                 max_range=cfg.max_range, fast=True)
         if (f.index + 1) % cfg.cycle_frames and f.index != cfg.frames - 1:
             continue
@@ -416,6 +462,7 @@ class SituationResult:
             "observed": {k: dict(v) for k, v in sorted(r.observed.items())},
             "seconds": round(self.seconds, 2), "compare_s": round(r.compare_s, 2),
             "render_s": round(r.render_s, 2), "model_cached": self.model_cached,
+            "mount": None if r.mount is None else r.mount.describe(),
         }
 
 
@@ -486,6 +533,7 @@ def run_situations(sset: ScenarioSet, cfg: SituationConfig, cache_dir: Path,
         pairs = [p for p in pairs if p.situation in only]
     wp = params or WorldModelParams()
     out: list[SituationResult] = []
+    surfaces: dict[str, ModelSurface] = {}  # of the model maps, for the mount calibration
     for p in pairs:
         t0 = time.perf_counter()
         name = str(p.situation)
@@ -498,8 +546,11 @@ def run_situations(sset: ScenarioSet, cfg: SituationConfig, cache_dir: Path,
         say(f"{name}: driving")
         hook = None if on_cycle is None else (
             lambda t, reps, n=name: on_cycle(n, t, reps))
+        mk = f"{p.model} {sensor.key()}"  # one model map per scene and sensor
+        if cfg.mount_calibration and mk not in surfaces:
+            surfaces[mk] = ModelSurface.of(model, *_region(sset.search_region))
         run = drive(model, sset.scenes[p.target], sensor, wm, cfg, sset.search_region,
-                    _watch_box(p, exp), p.target, wp, hook)
+                    _watch_box(p, exp), p.target, wp, hook, surfaces.get(mk))
         res = judge(name, exp, run, cfg.resolution, seconds=time.perf_counter() - t0)
         res.model_cached = cached
         out.append(res)

@@ -58,6 +58,7 @@ class WorldCloud:
     colors: U8 | None
     origin: F64
     pose: F64 = field(repr=False)
+    frame_id: str = ""  # the sensor's frame (recordings; "" for data sets)
 
 
 def select_frames(count: int, stride: int = 1, max_frames: int | None = None) -> list[int]:
@@ -269,7 +270,7 @@ class RecordingFeed:
         if img is not None and img.image.shape[:2] == msg.depth.shape:
             rgb = _rgb(img)[::stride, ::stride].reshape(-1, 3)[ok]
         return WorldCloud(i, msg.stamp, transform_points(pts[ok], pose), rgb,
-                          pose[:3, 3].copy(), pose)
+                          pose[:3, 3].copy(), pose, msg.frame_id)
 
     def _point_cloud(self, i: int, msg: PointCloud, stride: int,
                      max_range: float | None) -> WorldCloud:
@@ -280,7 +281,7 @@ class RecordingFeed:
         ok = _in_range(pts, origin, max_range)
         rgb = msg.colors[sel][ok] if msg.colors is not None else None
         return WorldCloud(i, msg.stamp, transform_points(pts[ok], pose), rgb,
-                          pose[:3, :3] @ origin + pose[:3, 3], pose)
+                          pose[:3, :3] @ origin + pose[:3, 3], pose, msg.frame_id)
 
 
 class _ColorJoin:

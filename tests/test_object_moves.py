@@ -106,14 +106,16 @@ def test_a_trolley_seen_more_fully_is_confirmed_one_sliding_away_is_not() -> Non
     # first a sliver of one side, then the whole trolley: its centre is 0.31 m off the
     # sliver's, and its box holds the sliver
     sliver = rep("exceeding", c + [-0.44, -0.16, 0.2], c + [-0.36, 0.16, 0.4], 0.4)
+    # seen whole twice (growing a little), then the same report while the robot drives on:
+    # the repeats are no new observations, the glimpse before was of the same trolley
     whole = [rep("exceeding", c + [-0.4, -0.45, 0.0], c + [0.15, 0.45, 0.9 + 0.01 * i], 0.4)
-             for i in range(4)]
+             for i in (0, 1, 1, 1, 1)]
     conf = Confirmer(params)
     out = conf.observe("r1", 0.0, run([sliver]))
     for i, w in enumerate(whole):
         out += conf.observe("r1", 1.0 + i, run([w]))
     assert [e.kind for e in out] == [EventKind.OBSTACLE]
-    assert out[0].first_seen == 1.0  # its still window started where it was seen whole
+    assert (out[0].first_seen, out[0].last_seen, out[0].observations) == (0.0, 2.0, 3)
     # a blob of the same size that slides 0.3 m off its earlier box each cycle waits (and,
     # beyond person_motion, is a person)
     conf = Confirmer(params)
@@ -179,7 +181,9 @@ def test_what_rests_on_a_cluster_on_the_floor_is_an_obstacle_what_hangs_is_not()
     c[2] = 0.0
     low = rep("exceeding", c + [-0.3, -0.2, 0.08], c + [0.3, 0.2, 0.40])
     high = rep("exceeding", c + [-0.3, -0.2, 0.40], c + [0.3, 0.25, 1.5])
-    assert [e.kind for e in run([low, high])] == [EventKind.OBSTACLE] * 2
+    both = run([low, high])  # resting on it: one thing, from the floor up
+    assert [e.kind for e in both] == [EventKind.OBSTACLE]
+    assert both[0].size[2] == pytest.approx(1.42)
     assert run([high]) == []
 
 
