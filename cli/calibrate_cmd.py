@@ -507,6 +507,28 @@ def check(
 # --------------------------------------------------------------------------------------------
 
 
+def _camera_edge(tree: Any, frame: str, stamps: list[float], cal: Any
+                 ) -> tuple[str, str, F64, F64] | None:
+    """The fixed edge a mount correction is written to: ``(parent, child,
+    parent_from_child, child_from_sensor)``. The calibration file's edge when one was given
+    (its child at or above the sensor's frame), else the nearest edge at or above the
+    sensor's frame that does not change over the drive (static, or broadcast with the same
+    value at every frame: a camera on a moving joint has none, None)."""
+    f: str | None = frame
+    while f is not None:
+        parent = tree.parent_of(f)
+        if parent is None:
+            return None
+        at = [tree.lookup(parent, f, t) for t in (stamps[0], stamps[len(stamps) // 2],
+                                                  stamps[-1])]
+        fixed = all(np.allclose(a, at[0], atol=1e-9) for a in at[1:])
+        if (cal is not None and (parent, f) == (cal.parent, cal.child)) or (
+                cal is None and fixed):
+            return (parent, f, at[0], tree.lookup(f, frame, stamps[0]))
+        f = parent
+    return None
+
+
 @app.command()
 def mount(
     feed_path: Annotated[list[Path], typer.Argument(metavar="FEED",
@@ -530,8 +552,10 @@ def mount(
     """The camera's mount calibrated against the site's model map: the rotation (and, with
     --translation, the offset) that puts the drive's frames, each at its recorded pose, best
     onto the model's surfaces. Prints the correction as JSON; with -o, writes the corrected
-    camera edge. A drive that turns (several headings) fixes all three angles. Exit 0: a
-    correction; 1: refused (too few matches, or implausibly large); 2: bad input."""
+    camera edge (the calibration file's edge with --calibration, else the nearest edge above
+    the camera that stays fixed over the drive). Use a drive that turns: a straight one
+    leaves angles weakly fixed, and nothing checks that yet. Exit 0: a correction; 1:
+    refused (too few matches, or implausibly large); 2: bad input."""
     from pydantic import ValidationError as PydanticError
 
     from octodiff.common.calibration import CalibrationError, load_calibration, save_transform
@@ -547,36 +571,49 @@ def mount(
 
     if frames < 1:
         raise _fail(f"--frames must be >= 1, got {frames}")
+    option = {"stride": "--pixel-stride", "max_range": "--max-range",
+              "fit_translation": "--translation"}
     try:
         params = MountFitParams(stride=pixel_stride, max_range=max_range,
                                 fit_translation=translation)
     except PydanticError as e:
-        raise _fail("; ".join(f"--{'-'.join(str(x) for x in r['loc'])}: {r['msg']}"
+        raise _fail("; ".join(f"{option.get(str(r['loc'][0]), r['loc'][0])}: {r['msg']}"
                               for r in e.errors())) from None
     try:
         m = OccupancyMap.load(model)
     except (OSError, ValueError) as e:  # OctomapFormatError is a ValueError
         raise _fail(f"{model}: cannot read the model map: {e}") from None
     views: list[View] = []
-    edge: tuple[str, str, F64, float] | None = None  # parent, sensor frame, matrix, stamp
+    skipped: list[str] = []
+    stamps: list[float] = []
+    sensor_frame = ""
+    stamps: list[float] = []
+    sensor_frame = ""
+    # the static edge to correct (parent, child) and child_from_sensor: the calibration's
+    # edge when one is given, else the nearest static edge at or above the sensor's frame
+    edge: tuple[str, str, F64, F64] | None = None
     try:
         cal = load_calibration(calibration) if calibration is not None else None
         with open_feed(feed_path, robot=robot, calibration=cal) as feed:
+            tree = getattr(feed, "tree", None)
+            if output is not None and tree is None:
+                raise _fail("-o needs a recording with a frame tree: data sets on disk carry "
+                            "their own poses, there is no camera edge to correct")
             for wc in feed.frames(select_frames(feed.count, 1, frames),
-                                  pixel_stride=pixel_stride, max_range=max_range):
+                                  pixel_stride=pixel_stride, max_range=max_range,
+                                  skipped=skipped):
                 inv = invert_transform(wc.pose)
                 cam = wc.points.astype(np.float64) @ inv[:3, :3].T + inv[:3, 3]
                 views.append(View(np.ascontiguousarray(cam), wc.pose))
-                tree = getattr(feed, "tree", None)
-                if edge is None and tree is not None and wc.frame_id:
-                    parent = tree.parent_of(wc.frame_id)
-                    if parent is not None:
-                        edge = (parent, wc.frame_id, tree.lookup(parent, wc.frame_id,
-                                                                 wc.stamp), wc.stamp)
+                stamps.append(wc.stamp)
+                sensor_frame = sensor_frame or wc.frame_id
+            if tree is not None and sensor_frame and stamps:
+                edge = _camera_edge(tree, sensor_frame, stamps, cal)
     except (CalibrationError, FeedError) as e:
         raise _fail(str(e)) from None
     if not views:
-        raise _fail(f"{', '.join(map(str, feed_path))}: no frame could be placed")
+        why = f" ({'; '.join(skipped[:3])})" if skipped else ""
+        raise _fail(f"{', '.join(map(str, feed_path))}: no frame could be placed{why}")
     pts = np.concatenate([v.world_from_camera[:3, :3] @ v.points.T
                           + v.world_from_camera[:3, 3:4] for v in views], axis=1)
     pad = 0.3  # the model around what the drive saw
@@ -599,10 +636,12 @@ def mount(
         err.print(fit.describe())
     if fit.applied and output is not None:
         if edge is None:
-            raise _fail("the feed has no frame tree edge for its camera: nothing to correct "
-                        "(data sets on disk carry their own poses)")
-        parent, child, mat, _stamp = edge
-        t = Transform.from_matrix(parent, child, 0.0, mat @ fit.correction)
+            raise _fail("no edge at or above the camera's frame stays fixed over the "
+                        "recording (a camera on a moving joint): nothing to write")
+        parent, child, upper, below = edge
+        # the correction acts in the sensor's frame: carried up to the edge's child
+        t = Transform.from_matrix(parent, child, 0.0,
+                                  upper @ below @ fit.correction @ invert_transform(below))
         save_transform(output, t, "camera mount calibrated against a model map (octodiff "
                        "calibrate mount)", residual_rms_mm=round(fit.rms_after * 1000, 3),
                        observations=fit.partners)

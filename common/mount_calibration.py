@@ -115,8 +115,9 @@ def view_points(depth: npt.NDArray[np.generic], intrinsics: Intrinsics,
 @dataclass(frozen=True)
 class MountFit:
     """``correction``: 4x4, applied on the camera side (``world_from_camera @ correction``);
-    the identity when ``applied`` is False (``reason`` says why). RMS point-to-plane residual
-    of the partners before and after, m."""
+    the identity when ``applied`` is False (``reason`` says why). RMS point-to-plane residual,
+    m, as placed and after the correction, each over the points with a partner within the
+    last stage's distance."""
 
     correction: F64
     applied: bool
@@ -259,11 +260,12 @@ class ModelSurface:
         dims = keys.max(axis=0) - k0 + 1 + p.normal_radius
         if int(np.prod(dims)) > MAX_GRID_CELLS:
             raise ValueError(f"the model's box is {dims.tolist()} cells: too large for one "
-                             "grid (give box_min/box_max)")
+                             "index grid (calibrate on a drive through part of the site)")
         g = (keys - k0).astype(np.int64)
         occ = np.full(tuple(int(v) for v in dims), -1, np.int32)
         occ[g[:, 0], g[:, 1], g[:, 2]] = np.arange(len(g), dtype=np.int32)
         cov, mean, cnt = _normals(g, occ, p.normal_radius)
+        del occ  # the index grid below is as large: not both at once
         m = np.empty((len(g), 3, 3))
         m[:, 0, 0], m[:, 1, 1], m[:, 2, 2] = cov[:, 0], cov[:, 1], cov[:, 2]
         m[:, 0, 1] = m[:, 1, 0] = cov[:, 3]
@@ -275,7 +277,7 @@ class ModelSurface:
         normals = v[:, :, 0]  # the smallest eigenvalue's vector
         # the index grid holds only the cells with a normal
         keep = np.flatnonzero(flat)
-        grid = np.full(occ.shape, -1, np.int32)
+        grid = np.full(tuple(int(v) for v in dims), -1, np.int32)
         grid[g[keep, 0], g[keep, 1], g[keep, 2]] = np.arange(len(keep), dtype=np.int32)
         # a cell's plane passes through its neighbourhood's centroid, not its own centre: a
         # surface that straddles two layers of cells lies between them
@@ -284,8 +286,8 @@ class ModelSurface:
         return cls(centres, np.ascontiguousarray(normals[keep]), grid, origin, res)
 
     def partners(self, world: F64, max_distance: float) -> I64:
-        """Index of each point's partner (nearest surface cell centre within
-        ``max_distance``), or -1."""
+        """Index of each point's partner, or -1: the surface cell whose centre is nearest,
+        if its plane's anchor (the centroid, see :meth:`of`) is within ``max_distance``."""
         g = (world - self.origin) / self.resolution
         r = max(1, int(math.ceil(max_distance / self.resolution)))
         idx = _partners(np.ascontiguousarray(g), self.grid, r)
@@ -342,15 +344,15 @@ def fit_mount(surface: ModelSurface, views: Iterable[View],
                       world[ok] - surface.centres[idx[ok]])
         return idx[ok], cam[ok], r, ok
 
-    rms0: float | None = None
+    # as placed, over the last stage's partners: what rms_after is measured over too
+    r0 = residuals(p.distances[-1])[2]
+    rms0 = float(np.sqrt(np.mean(r0 * r0))) if len(r0) else 0.0
     for dist in p.distances:
         for _ in range(p.iterations):
             idx, cam, r, ok = residuals(dist)
             if len(r) < p.min_partners:
-                return MountFit(np.eye(4), False, len(r), rms0 or 0.0, 0.0,
+                return MountFit(np.eye(4), False, len(r), rms0, rms0,
                                 f"{len(r)} partners, {p.min_partners} needed")
-            if rms0 is None:
-                rms0 = float(np.sqrt(np.mean(r * r)))
             n_c = np.einsum("nji,nj->ni", rot[ok], surface.normals[idx])  # camera frame
             jac = np.cross(cam, n_c)
             if p.fit_translation:
@@ -365,7 +367,7 @@ def fit_mount(surface: ModelSurface, views: Iterable[View],
     r = residuals(p.distances[-1])[2]
     used = len(r)
     rms = float(np.sqrt(np.mean(r * r))) if used else 0.0
-    fit = MountFit(c, True, used, rms0 or 0.0, rms)
+    fit = MountFit(c, True, used, rms0, rms)
     if fit.translation > p.max_translation or fit.rotation_deg > p.max_rotation_deg:
         return MountFit(np.eye(4), False, used, fit.rms_before, fit.rms_after,
                         f"implausible: {fit.translation * 100:.1f} cm, "

@@ -186,7 +186,8 @@ def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
         occ_t = ts == OCCUPIED
         # the bottom layer counts only where the model had it occupied too: a support
         # seen a cell high (under a gone box, the shelf board) is not the object
-        occ_t[:, :, 0] &= ms[:, :, 0] == OCCUPIED
+        if dims[2] > 1:  # (an interior one layer tall is all bottom: left as it is)
+            occ_t[:, :, 0] &= ms[:, :, 0] == OCCUPIED
         occ = int(np.count_nonzero(occ_t))
         seen = (ts == FREE) & (ms != FREE)
         low = seen[:, :, :max(int(dims[2]) // 2, 1)]  # the lower half of its layers
