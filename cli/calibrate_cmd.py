@@ -556,10 +556,13 @@ def mount(
     the camera that stays fixed over the drive). Use a drive that turns: a straight one
     leaves angles weakly fixed, and nothing checks that yet. Exit 0: a correction; 1:
     refused (too few matches, or implausibly large); 2: bad input."""
-    from pydantic import ValidationError as PydanticError
-
     from octodiff.common.calibration import CalibrationError, load_calibration, save_transform
-    from octodiff.common.frames import Transform, invert_transform, matrix_to_rpy
+    from octodiff.common.frames import (
+        Transform,
+        invert_transform,
+        matrix_to_rpy,
+        transform_points,
+    )
     from octodiff.common.mount_calibration import (
         ModelSurface,
         MountFitParams,
@@ -571,14 +574,11 @@ def mount(
 
     if frames < 1:
         raise _fail(f"--frames must be >= 1, got {frames}")
-    option = {"stride": "--pixel-stride", "max_range": "--max-range",
-              "fit_translation": "--translation"}
-    try:
-        params = MountFitParams(stride=pixel_stride, max_range=max_range,
-                                fit_translation=translation)
-    except PydanticError as e:
-        raise _fail("; ".join(f"{option.get(str(r['loc'][0]), r['loc'][0])}: {r['msg']}"
-                              for r in e.errors())) from None
+    if not 1 <= pixel_stride <= 64:
+        raise _fail(f"--pixel-stride must be 1-64, got {pixel_stride}")
+    if not (max_range > 0 and math.isfinite(max_range)):
+        raise _fail(f"--max-range must be a positive number, got {max_range}")
+    params = MountFitParams(fit_translation=translation)
     try:
         m = OccupancyMap.load(model)
     except (OSError, ValueError) as e:  # OctomapFormatError is a ValueError
@@ -587,10 +587,8 @@ def mount(
     skipped: list[str] = []
     stamps: list[float] = []
     sensor_frame = ""
-    stamps: list[float] = []
-    sensor_frame = ""
-    # the static edge to correct (parent, child) and child_from_sensor: the calibration's
-    # edge when one is given, else the nearest static edge at or above the sensor's frame
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)  # what the drive saw, world
+    # the edge to correct: (parent, child, parent_from_child, child_from_sensor)
     edge: tuple[str, str, F64, F64] | None = None
     try:
         cal = load_calibration(calibration) if calibration is not None else None
@@ -602,8 +600,10 @@ def mount(
             for wc in feed.frames(select_frames(feed.count, 1, frames),
                                   pixel_stride=pixel_stride, max_range=max_range,
                                   skipped=skipped):
-                inv = invert_transform(wc.pose)
-                cam = wc.points.astype(np.float64) @ inv[:3, :3].T + inv[:3, 3]
+                world = wc.points.astype(np.float64)
+                if len(world):
+                    lo, hi = np.minimum(lo, world.min(axis=0)), np.maximum(hi, world.max(axis=0))
+                cam = transform_points(invert_transform(wc.pose), world)
                 views.append(View(np.ascontiguousarray(cam), wc.pose))
                 stamps.append(wc.stamp)
                 sensor_frame = sensor_frame or wc.frame_id
@@ -611,14 +611,12 @@ def mount(
                 edge = _camera_edge(tree, sensor_frame, stamps, cal)
     except (CalibrationError, FeedError) as e:
         raise _fail(str(e)) from None
-    if not views:
+    if not views or not np.all(np.isfinite(lo)):
         why = f" ({'; '.join(skipped[:3])})" if skipped else ""
         raise _fail(f"{', '.join(map(str, feed_path))}: no frame could be placed{why}")
-    pts = np.concatenate([v.world_from_camera[:3, :3] @ v.points.T
-                          + v.world_from_camera[:3, 3:4] for v in views], axis=1)
     pad = 0.3  # the model around what the drive saw
     try:
-        surface = ModelSurface.of(m, pts.min(axis=1) - pad, pts.max(axis=1) + pad, params)
+        surface = ModelSurface.of(m, lo - pad, hi + pad, params)
     except ValueError as e:
         raise _fail(f"{model}: {e}") from None
     fit = fit_mount(surface, views, params)

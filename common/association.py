@@ -72,6 +72,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
+from itertools import combinations
 
 import numpy as np
 import numpy.typing as npt
@@ -614,24 +615,22 @@ def _join(events: list[ObjectEvent], kind: EventKind, gap: float,
         return events
     lo = np.array([np.subtract(events[i].center, np.divide(events[i].size, 2)) for i in idx])
     hi = np.array([np.add(events[i].center, np.divide(events[i].size, 2)) for i in idx])
+    # the pairs that may join: within gap, and of one parent (a group keeps one parent)
+    near = np.all((lo[:, None] - gap <= hi[None]) & (lo[None] - gap <= hi[:, None]), axis=2)
+    parents = [events[i].parent for i in idx]
+    near &= np.array([[u == v for v in parents] for u in parents])
     groups = [[a] for a in range(len(idx))]
     merged = True
     while merged:  # join pairs of groups until none is left to join
         merged = False
-        for a in range(len(groups)):
-            for b in range(a + 1, len(groups)):
-                ga, gb = groups[a], groups[b]
-                if any(events[idx[u]].parent != events[idx[v]].parent for u in ga for v in gb):
-                    continue
-                near = any(bool(np.all((lo[u] - gap <= hi[v]) & (lo[v] - gap <= hi[u])))
-                           for u in ga for v in gb)
-                span = hi[ga + gb].max(axis=0) - lo[ga + gb].min(axis=0)
-                if near and (max_size is None or float(span[:2].max()) <= max_size):
-                    groups[a] = ga + gb
-                    del groups[b]
-                    merged = True
-                    break
-            if merged:
+        for a, b in combinations(range(len(groups)), 2):
+            ga, gb = groups[a], groups[b]
+            span = hi[ga + gb].max(axis=0) - lo[ga + gb].min(axis=0)
+            if bool(near[np.ix_(ga, gb)].any()) and (
+                    max_size is None or float(span[:2].max()) <= max_size):
+                groups[a] = ga + gb
+                del groups[b]
+                merged = True
                 break
     if len(groups) == len(idx):
         return events

@@ -42,7 +42,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from octodiff.common.calibration import rotation_angle_deg
 from octodiff.common.camera import Intrinsics, depth_to_points
-from octodiff.common.frames import matrix_to_rpy
+from octodiff.common.frames import make_transform, matrix_to_rpy
 from octodiff.common.leaves import LeafSet
 from octodiff.common.object_shift import occupied_keys
 from octodiff.common.occupancy_map import OccupancyMap
@@ -63,9 +63,6 @@ class MountFitParams(BaseModel):
 
     model_config = ConfigDict(frozen=True, extra="forbid")
 
-    stride: int = Field(8, ge=1, le=64, description="every stride-th pixel along each image "
-                        "axis is used (a VGA frame gives 80 x 60 points)")
-    max_range: float = Field(3.5, gt=0.0, description="farther points are not used, m")
     distances: tuple[float, ...] = Field(
         (0.12, 0.08, 0.06, 0.06), min_length=1, description="correspondence distance of each "
         "stage, m (a partner farther than this is not one)")
@@ -100,8 +97,9 @@ class View:
 def view_points(depth: npt.NDArray[np.generic], intrinsics: Intrinsics,
                 world_from_camera: npt.ArrayLike, *, stride: int = 8, max_range: float = 3.5,
                 depth_scale: float = 1000.0) -> View:
-    """The :class:`View` of a depth image: every ``stride``-th pixel with depth up to
-    ``max_range`` (a thinned cloud: the fit needs coverage, not every pixel)."""
+    """The :class:`View` of a depth image: every ``stride``-th pixel along each image axis
+    (a VGA frame gives 80 x 60 points: the fit needs coverage, not every pixel) with depth
+    up to ``max_range``, m."""
     pose = np.asarray(world_from_camera, np.float64)
     if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
         raise ValueError(f"world_from_camera must be a finite 4x4 matrix, got {pose.shape}")
@@ -309,9 +307,7 @@ def _exp(xi: F64) -> F64:
         r = np.eye(3) + k
     else:
         r = np.eye(3) + math.sin(th) / th * k + (1 - math.cos(th)) / th ** 2 * (k @ k)
-    out = np.eye(4)
-    out[:3, :3], out[:3, 3] = r, t
-    return out
+    return make_transform(r, t)
 
 
 def _stack(views: list[View]) -> tuple[F64, F64, F64]:
