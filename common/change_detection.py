@@ -55,7 +55,6 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
-from typing import TypeAlias
 
 import numba as nb
 import numpy as np
@@ -70,11 +69,10 @@ from octodiff.common.change_report import (
 )
 from octodiff.common.clustering import cluster_cells
 from octodiff.common.leaves import LeafSet
-from octodiff.common.occupancy_map import OccupancyMap
+from octodiff.common.occupancy_map import MapLike, OccupancyMap, occupied_threshold
 from octodiff.common.octree_keys import KEY_OFFSET, MAX_KEY, TREE_DEPTH
 from octodiff.common.regions import RegionId, RegionModel, SearchRegion
 from octodiff.common.registration import Alignment, align_maps, occupied_centres
-from octodiff.common.sensor_model import logodds
 
 __all__ = [
     "TILE_CELLS",
@@ -91,7 +89,6 @@ __all__ = [
     "state_threshold",
 ]
 
-MapLike: TypeAlias = OccupancyMap | LeafSet
 F64 = npt.NDArray[np.float64]
 F32 = npt.NDArray[np.float32]
 I64 = npt.NDArray[np.int64]
@@ -367,9 +364,7 @@ def _common_resolution(model: MapLike, target: MapLike) -> float:
 
 def state_threshold(m: MapLike, params: ComparisonParams) -> float:
     """Log-odds at and above which a leaf of ``m`` is occupied."""
-    if isinstance(m, OccupancyMap):
-        return float(m.sensor_model.lo_threshold)
-    return float(logodds(params.occupancy_threshold))
+    return occupied_threshold(m, params.occupancy_threshold)
 
 
 def box_keys(lo: F64, hi: F64, res: float) -> tuple[I64, I64]:

@@ -45,9 +45,8 @@ from octodiff.common.camera import Intrinsics, depth_to_points
 from octodiff.common.frames import make_transform, matrix_to_rpy
 from octodiff.common.leaves import LeafSet
 from octodiff.common.object_shift import occupied_keys
-from octodiff.common.occupancy_map import OccupancyMap
+from octodiff.common.occupancy_map import OccupancyMap, occupied_threshold
 from octodiff.common.octree_keys import KEY_OFFSET
-from octodiff.common.sensor_model import logodds
 
 __all__ = ["MountFit", "MountFitParams", "ModelSurface", "View", "fit_mount", "view_points"]
 
@@ -234,15 +233,14 @@ class ModelSurface:
         """The surface of ``model`` (inside [box_min, box_max], else the whole map)."""
         p = params or MountFitParams()
         res = float(model.resolution)
+        thr = occupied_threshold(model, p.occupancy_threshold)
         if isinstance(model, OccupancyMap):
-            thr = float(model.sensor_model.lo_threshold)
             if box_min is None or box_max is None:
                 b = model.bounds()
                 if b is None:
                     raise ValueError("the model map is empty: nothing to calibrate against")
                 box_min, box_max = b
         else:
-            thr = float(logodds(p.occupancy_threshold))
             if box_min is None or box_max is None:
                 c = model.centers()
                 if len(c) == 0:

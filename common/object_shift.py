@@ -67,17 +67,14 @@ import numpy.typing as npt
 from pydantic import BaseModel, ConfigDict, Field
 
 from octodiff.common.change_report import Vec3
-from octodiff.common.leaves import LeafSet
-from octodiff.common.occupancy_map import OccupancyMap
+from octodiff.common.occupancy_map import MapLike, OccupancyMap, occupied_threshold
 from octodiff.common.octree_keys import KEY_OFFSET, MAX_KEY, TREE_DEPTH
-from octodiff.common.sensor_model import logodds
 
 __all__ = ["Box", "ObjectShift", "ShiftCache", "ShiftParams", "estimate_shift",
            "estimate_shifts", "occupied_keys", "parse_fixed"]
 
 F64 = npt.NDArray[np.float64]
 I64 = npt.NDArray[np.int64]
-MapLike = OccupancyMap | LeafSet
 #: an object's world box (lo, hi), metres
 Box = tuple[F64, F64]
 #: cells the whole-cell search looks at (a thinned set; the refinement uses all)
@@ -177,12 +174,6 @@ def parse_fixed(doc: object) -> tuple[dict[str, Box], dict[str, str]]:
             v = v["box"]
         boxes[oid] = _as_box(oid, v)
     return boxes, groups
-
-
-def _threshold(m: MapLike, p: ShiftParams) -> float:
-    if isinstance(m, OccupancyMap):
-        return float(m.sensor_model.lo_threshold)
-    return float(logodds(p.occupancy_threshold))
 
 
 def occupied_keys(m: MapLike, kmin: I64, kmax: I64, threshold: float) -> I64:
@@ -576,7 +567,8 @@ def _model_cells(model: MapLike, parsed: Sequence[tuple[str, Box]], res: float,
     lo_all = np.min([k[2] for k in keyboxes], axis=0) - grow
     hi_all = np.max([k[3] for k in keyboxes], axis=0) + grow
     # cells of the model around all boxes, fetched once (per box it would repeat the work)
-    mkeys = _by_x(occupied_keys(model, lo_all, hi_all, _threshold(model, p)))
+    thr = occupied_threshold(model, p.occupancy_threshold)
+    mkeys = _by_x(occupied_keys(model, lo_all, hi_all, thr))
     mx = mkeys[:, 0].copy()
     racks = []
     for oid, center, kmin, kmax in keyboxes:
@@ -625,7 +617,8 @@ class ShiftCache:
 
     def _get(self, model: MapLike, parsed: Sequence[tuple[str, Box]], res: float,
              p: ShiftParams) -> _ModelCells:
-        key = (res, _threshold(model, p), _windows(res, p)[:3], p.floor_clearance,
+        key = (res, occupied_threshold(model, p.occupancy_threshold), _windows(res, p)[:3],
+               p.floor_clearance,
                tuple((oid, tuple(lo.tolist()), tuple(hi.tolist())) for oid, (lo, hi) in parsed))
         if self._cells is None or self._model is not model or self._key != key:
             self._cells = _model_cells(model, parsed, res, p)
@@ -699,7 +692,7 @@ def estimate_shifts(model: MapLike, target: MapLike, boxes: Mapping[str, object]
         counts = np.zeros(len(cells.racks), np.int64)
         # the threshold as the leaves store log-odds (numpy compares a float32 array with
         # a Python float in float32: so must the kernel)
-        thr = lv.log_odds.dtype.type(_threshold(target, p))
+        thr = lv.log_odds.dtype.type(occupied_threshold(target, p.occupancy_threshold))
         _raster(lv.keys, lv.depth, lv.log_odds, thr, cells.g0, cells.dims, cells.offs, buf,
                 counts)
         for ri, rk in enumerate(cells.racks):

@@ -20,6 +20,7 @@ import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TypeAlias
 
 import numpy as np
 import numpy.typing as npt
@@ -36,7 +37,7 @@ from octodiff.common.raycast import (
     mark_scan,
     prepare_scan,
 )
-from octodiff.common.sensor_model import SensorModel
+from octodiff.common.sensor_model import SensorModel, logodds
 
 # Largest scratch grid one pass may use; larger scans are traced in slabs.
 SCRATCH_LIMIT_BYTES = 256 << 20
@@ -489,3 +490,15 @@ class OccupancyMap:
 
         f = load_octomap(path)
         return cls.from_leaves(f.leaves, sensor_model)
+
+
+# What comparison, object views, shifts and the mount fit read: a live map or its leaves.
+MapLike: TypeAlias = OccupancyMap | LeafSet
+
+
+def occupied_threshold(m: OccupancyMap | LeafSet, probability: float) -> float:
+    """Log-odds at and above which a leaf of ``m`` is occupied: a live map's own sensor-model
+    threshold, else (leaves read from a file carry no sensor model) ``probability``'s."""
+    if isinstance(m, OccupancyMap):
+        return float(m.sensor_model.lo_threshold)
+    return float(logodds(probability))
