@@ -49,13 +49,18 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    one of a part's faces across its thin axis is that part's surface seen off, and so is a
    report ``structure_fit`` inside one) it is,
    inside a rack's box, an ``EXTRA`` box in that rack; elsewhere, reaching down to within
-   ``floor_gap`` of the floor or resting on another exceeding report (what hangs in the air
-   stands on nothing: a surface seen between two racks), an ``OBSTACLE`` candidate (the
-   confirmer turns a candidate that moves into a ``PERSON``); outside racks, within
-   ``same_thing_gap`` of a known obstacle, it is more of that obstacle (one trolley seen as
+   ``floor_gap`` of the floor or resting on another exceeding report, an ``OBSTACLE``
+   candidate (the confirmer turns a candidate that moves into a ``PERSON``); one that hangs
+   in the air is a candidate not ``grounded``, which the confirmer follows but does not
+   write until it is seen standing (a surface seen between two racks never is; the top of
+   a trolley whose lower part was hidden is, once the robot sees it whole); outside racks,
+   within ``same_thing_gap`` of a known obstacle, it is more of that obstacle (one trolley seen as
    two clusters). A cycle's extra boxes in one rack within ``same_thing_gap`` of each other
    are one box, and its obstacles within ``same_thing_gap`` one obstacle while together no
    wider than ``obstacle_max_size`` (one thing seen in parts; a walker's trail is longer).
+   A new thing's event is centred on its report's box, not on its cells' centroid (which
+   leans to the faces seen): the World Model writes a node of that box there, and the
+   confirmer's still window compares those boxes.
 
 Missing reports that fit nothing or the old place of an object whose move was accepted, and
 exceeding reports inside a present solid without a missing partner, are explained already
@@ -92,6 +97,8 @@ SOLID_NAMES = ("box", "pallet", "obstacle")
 STRUCTURE_NAMES = ("upright", "shelf", "slope", "back_panel", "stop")
 #: objects that slide on their support: a move keeps dz = 0
 SLIDING_NAMES = ("box", "pallet", "obstacle", "rack")
+#: a slab faces along a lane when its normal is within ~25 degrees of it (cos)
+LANE_ALIGNED = 0.9
 
 
 class AssociationParams(BaseModel):
@@ -179,6 +186,9 @@ class WorldIndex:
     hi: FloatArray
     rack: list[str | None]  # the rack each object belongs to
     fill: FloatArray  # box fill (1 when not a box / unknown)
+    #: world direction (unit, horizontal) of the lane a box slides in: its level's
+    #: ``lanes`` axis; zero where the model says none
+    lane: FloatArray
     # select() answers, kept: every cycle asks the same few (read-only arrays)
     _selected: dict[tuple[tuple[str, ...], bool | None], npt.NDArray[np.intp]] = field(
         default_factory=dict, init=False, repr=False, compare=False)
@@ -192,13 +202,23 @@ class WorldIndex:
         present = np.array([graph[i].state == "present" for i in ids], bool)
         racks: list[str | None] = []
         fill = np.ones(len(ids))
+        lane = np.zeros((len(ids), 3))
         for k, i in enumerate(ids):
             chain = [i, *graph.ancestors(i)]
             racks.append(next((a for a in chain if graph[a].name == "rack"), None))
             f = graph[i].properties.get("fill")
             if isinstance(f, int | float) and not isinstance(f, bool):
                 fill[k] = float(f)
-        return cls(ids, names, present, lo, hi, racks, fill)
+            parent = graph[i].parent
+            axis = graph[parent].properties.get("lanes") if (
+                parent is not None and parent in graph) else None
+            if names[k] == "box" and parent is not None and axis in ("x", "y"):
+                d = graph.world_matrix(parent)[:3, "xy".index(str(axis))].copy()
+                d[2] = 0.0
+                n = float(np.linalg.norm(d))
+                if n > 1e-6:
+                    lane[k] = d / n
+        return cls(ids, names, present, lo, hi, racks, fill, lane)
 
     def patched(self, old: SceneGraph, new: SceneGraph, changed: Iterable[SceneNode]
                 ) -> WorldIndex | None:
@@ -221,7 +241,7 @@ class WorldIndex:
             f = n.properties.get("fill")
             fill[k] = float(f) if isinstance(f, int | float) and not isinstance(f, bool) else 1.0
         return WorldIndex(list(self.ids), list(self.names), present, self.lo, self.hi,
-                          list(self.rack), fill)
+                          list(self.rack), fill, self.lane)
 
     def solid_boxes(self) -> dict[str, tuple[FloatArray, FloatArray]]:
         """World boxes of the present solids (what can go missing), by id."""
@@ -287,6 +307,17 @@ def _shift(x: _Report, y: _Report, olo: FloatArray, ohi: FloatArray, tol: float
     return np.asarray(np.where(within, 0.0, one_side), np.float64)
 
 
+def _along_lane(d: FloatArray, lane: FloatArray) -> FloatArray:
+    """A box's move ``d`` in its lane: the horizontal part along ``lane`` (a box slides in
+    its lane; what seems sideways is the blur of the new place's sides), z kept. Unchanged
+    where the model gives no lane."""
+    if not lane.any():
+        return d
+    out = lane * float(d[0] * lane[0] + d[1] * lane[1])
+    out[2] = d[2]
+    return out
+
+
 def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, racks: set[str],
                skip: set[int]) -> tuple[int, FloatArray] | None:
     """A box seen moved by one strip of its new place (rule 6): exceeding slab ``x`` (at
@@ -295,7 +326,10 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, racks: set[s
     ``face_min_shift`` to ``move_radius`` beside it, in the box's rack (one of ``racks``,
     those holding the slab's centre); boxes in ``skip`` are not considered. A box slid
     along its lane may show only its new front, or the top of its new back end: its old
-    place is hidden or too thin to report. Returns (box, delta)."""
+    place is hidden or too thin to report. The way there must be clear: a box that would
+    have passed through another present box (by more than ``margin``) did not slide there
+    (a surface seen off at the rack's end is not the far box of the row). Returns (box,
+    delta)."""
     ext = x.hi - x.lo
     a = int(np.argmin(ext[:2]))  # the slab's normal
     b = 1 - a
@@ -314,9 +348,21 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, racks: set[s
     reach = p.move_radius.get("box", 0.3)
     ok = width & height & (np.abs(d) >= p.face_min_shift) & (np.abs(d) <= reach)
     best: tuple[int, float] | None = None  # (box, signed shift)
+    others = index.lo[boxes][index.present[boxes]], index.hi[boxes][index.present[boxes]]
     for i in np.flatnonzero(ok).tolist():
         k = int(boxes[i])
         if k in skip or index.rack[k] not in racks:
+            continue
+        if index.lane[k].any() and abs(float(index.lane[k][a])) < LANE_ALIGNED:
+            continue  # the slab faces across the box's lane: it cannot have slid that way
+        # the way it slid must be clear: a box does not pass through another one
+        slo, shi = index.lo[k].copy(), index.hi[k].copy()
+        if d[i] > 0:
+            slo[a], shi[a] = hi[i, a], hi[i, a] + d[i]
+        else:
+            slo[a], shi[a] = lo[i, a] + d[i], lo[i, a]
+        depth = np.minimum(shi, others[1]) - np.maximum(slo, others[0])
+        if bool(np.any(np.all(depth > p.margin, axis=1))):
             continue
         if best is None or abs(float(d[i])) < abs(best[1]):
             best = (k, float(d[i]))
@@ -330,7 +376,8 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, racks: set[s
 def _event(kind: EventKind, rep: _Report | None, *, source: str, stamp: float,
            object_id: str | None = None, name: str = "object", parent: str | None = None,
            delta: FloatArray | None = None, center: FloatArray | None = None,
-           size: FloatArray | None = None, volume: float | None = None) -> ObjectEvent:
+           size: FloatArray | None = None, volume: float | None = None,
+           grounded: bool = True) -> ObjectEvent:
     c = center if center is not None else (rep.c if rep is not None else np.zeros(3))
     s = size if size is not None else (rep.hi - rep.lo if rep is not None else np.zeros(3))
     return ObjectEvent(
@@ -341,7 +388,7 @@ def _event(kind: EventKind, rep: _Report | None, *, source: str, stamp: float,
         volume=float(volume if volume is not None else (rep.r.volume if rep else 0.0)),
         confidence=float(rep.r.confidence) if rep is not None else 1.0,
         sources=(source,) if source else (), observations=1, first_seen=stamp,
-        last_seen=stamp)
+        last_seen=stamp, grounded=grounded)
 
 
 def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str,
@@ -542,7 +589,8 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         if index.rack[k] in nudged and float(np.linalg.norm(d)) <= p.rack_nudge_max:
             continue  # carried by the rack
         out.events.append(_event(EventKind.MOVED, y, source=source, stamp=stamp,
-                                 object_id=index.ids[k], name=index.names[k], delta=d,
+                                 object_id=index.ids[k], name=index.names[k],
+                                 delta=_along_lane(d, index.lane[k]),
                                  volume=x.r.volume + y.r.volume))
     # 5. missing (what is left of an object that moved is its old place: part of the move)
     moved = {k for k, _x, _y, _d in moves}
@@ -584,20 +632,23 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         inside = [k for k in holds.tolist() if index.present[k]]
         if inside:
             out.events.append(_event(EventKind.EXTRA, x, source=source, stamp=stamp,
-                                     name="box", parent=index.ids[inside[0]]))
-        elif float(x.lo[2]) > p.floor_gap and not any(
-                y is not x and float(y.lo[2]) < float(x.lo[2]) <= float(y.hi[2]) + g
-                and bool(np.all(np.minimum(x.hi[:2], y.hi[:2]) > np.maximum(x.lo[:2],
-                                                                            y.lo[:2])))
-                for y in exceeding):
-            out.explained += 1  # hangs in the air outside every rack: stands on nothing
+                                     name="box", parent=index.ids[inside[0]],
+                                     center=(x.lo + x.hi) / 2))
         elif obstacles.size and bool(np.any(
                 np.all(x.lo - p.same_thing_gap <= index.hi[obstacles], axis=1)
                 & np.all(index.lo[obstacles] - p.same_thing_gap <= x.hi, axis=1))):
             out.explained += 1  # more of an obstacle already known (one trolley, two parts)
         else:
+            # what hangs in the air outside every rack stands on nothing (yet): a surface
+            # seen between two racks, or the top of a thing whose lower part is still hidden
+            hangs = float(x.lo[2]) > p.floor_gap and not any(
+                y is not x and float(y.lo[2]) < float(x.lo[2]) <= float(y.hi[2]) + g
+                and bool(np.all(np.minimum(x.hi[:2], y.hi[:2]) > np.maximum(x.lo[:2],
+                                                                            y.lo[:2])))
+                for y in exceeding)
             out.events.append(_event(EventKind.OBSTACLE, x, source=source, stamp=stamp,
-                                     name="obstacle"))
+                                     name="obstacle", center=(x.lo + x.hi) / 2,
+                                     grounded=not hangs))
     out.events = _join(out.events, EventKind.EXTRA, p.same_thing_gap)
     out.events = _join(out.events, EventKind.OBSTACLE, p.same_thing_gap, p.obstacle_max_size)
     return out
@@ -649,7 +700,8 @@ def _join(events: list[ObjectEvent], kind: EventKind, gap: float,
                 "center": (float(c[0]), float(c[1]), float(c[2])),
                 "size": (float(sz[0]), float(sz[1]), float(sz[2])),
                 "volume": float(sum(events[idx[m]].volume for m in g)),
-                "confidence": max(events[idx[m]].confidence for m in g)}))
+                "confidence": max(events[idx[m]].confidence for m in g),
+                "grounded": any(events[idx[m]].grounded for m in g)}))
     return out
 
 

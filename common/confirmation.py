@@ -26,6 +26,12 @@ A track is confirmed (emitted once, as one merged :class:`ObjectEvent`) when
   merged event carries the median), and a robot whose delta jumps by more than that from
   one cycle to the next starts its count over (a move must be told the same way).
 
+An obstacle candidate that hangs in the air (``ObjectEvent.grounded`` false: nothing seen
+under it yet) is followed like any other, its observations counted, but written (or called
+a person) only in a cycle whose evidence stands on the floor: a trolley whose lower part
+was hidden at first is written once the robot sees it whole, the glimpses of its top
+counted; a surface seen between two racks never is.
+
 A new-thing track within ``same_thing_gap`` of one already written is part of that thing
 (two clusters of one trolley) and not written again. A new-thing track whose position
 wanders more than ``person_motion`` is a **person** (or
@@ -113,6 +119,7 @@ class Track:
     evidence: dict[str, frozenset[Evidence]] = field(default_factory=dict)  # last, per robot
     emitted: bool = False
     person: bool = False
+    grounded: bool = True  # its last cycle's evidence stands on something (obstacles)
 
     def support(self) -> int:
         return len(self.supporters)
@@ -151,6 +158,7 @@ class Confirmer:
         seen: set[tuple[str, str]] = set()
         evidence: dict[tuple[str, str], set[Evidence]] = {}
         certain: set[tuple[str, str]] = set()
+        grounded: dict[tuple[str, str], bool] = {}
         for e in events:
             if e.kind is EventKind.ROBOT:
                 continue
@@ -170,6 +178,7 @@ class Confirmer:
                  (round(e.size[0], 6), round(e.size[1], 6), round(e.size[2], 6))))
             if e.confidence >= self.params.certain:
                 certain.add(key)
+            grounded[key] = grounded.get(key, False) or e.grounded
             seen.add(key)
             t.last_seen = max(t.last_seen, stamp)
             t.supporters.add(robot)
@@ -197,6 +206,7 @@ class Confirmer:
             # new was seen there: a surface seen once from a grazing angle, a trail left by
             # something that moved on), not another observation
             t = self.tracks[key]
+            t.grounded = grounded[key]
             said = frozenset(evidence[key])
             before = t.evidence.get(robot)
             repeat_counts = t.object_id is not None and self.params.repeats_count_for_objects
@@ -242,6 +252,8 @@ class Confirmer:
         p = self.params
         if t.emitted or not t.supporters:
             return None
+        if t.kind is EventKind.OBSTACLE and not t.grounded:
+            return None  # hangs in the air: followed (its glimpses count), not yet written
         if t.kind in _SPATIAL and t.wander > p.person_motion:
             t.person = True
             t.emitted = True

@@ -5,7 +5,9 @@
 :mod:`.scene` is the World Model's), ``name`` = the object's kind, ``origin`` = its pose
 relative to its parent, and ``boundingVolume`` = its L x W footprint extruded by H (scene
 objects have their frame at the cuboid's centre, as the seed's bounding volumes do).
-Catalogue references and box fill levels become ``properties`` (``type``, ``fill``).
+Catalogue references and box fill levels become ``properties`` (``type``, ``fill``); a
+rack level's ``lanes`` (``"y"``) names its local axis along which the boxes in its lanes
+slide (the association reads a box's move along it).
 Moving objects (people, other robots) are not part of the model.
 
 A supermarket's loop aisle becomes four ``aisle`` nodes (straight stretches, floor to 2 m),
@@ -67,6 +69,8 @@ def world_model_of(scene: Scene, *, aisles: bool = True) -> SceneGraph:
             props["type"] = o.ref
         if o.kind is ObjectKind.BOX:
             props["fill"] = float(o.fill)
+        if o.kind in (ObjectKind.SHELF, ObjectKind.SLOPE):
+            props["lanes"] = "y"  # its boxes stand in lanes front to back (scene.rack_lanes)
         lx, ly, lz = o.size
         nodes.append(SceneNode(
             id=o.id, name=o.kind.value, parent=o.parent,

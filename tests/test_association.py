@@ -116,10 +116,9 @@ def test_extra_box_in_a_rack_and_obstacle_in_the_aisle() -> None:
     c[2] = 0.0  # on the floor
     ev = run([rep("exceeding", c - [0.3, 0.2, 0.0], c + [0.3, 0.2, 0.9])])
     assert [e.kind for e in ev] == [EventKind.OBSTACLE]
-    # the same 0.5 m above the floor stands on nothing: no obstacle
-    res = associate([rep("exceeding", c - [0.3, 0.2, -0.5], c + [0.3, 0.2, 1.4])], IDX,
-                    source="r1", stamp=1.0)
-    assert res.events == [] and res.explained == 1
+    # the same 0.5 m above the floor stands on nothing (yet): a candidate, not grounded
+    ev = run([rep("exceeding", c - [0.3, 0.2, -0.5], c + [0.3, 0.2, 1.4])])
+    assert [(e.kind, e.grounded) for e in ev] == [(EventKind.OBSTACLE, False)]
 
 
 def test_returned_robot_and_explained_reports() -> None:

@@ -8,9 +8,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from octodiff.common.association import WorldIndex, associate
+from octodiff.common.association import AssociationParams, WorldIndex, associate
 from octodiff.common.change_report import ChangeKind, ChangeReport
 from octodiff.common.confirmation import ConfirmationParams, Confirmer
+from octodiff.common.worldmodel import WorldModel
 from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
 from octodiff.sim_feeds.world_model import sample_world_model
 
@@ -175,7 +176,7 @@ def test_a_box_put_on_the_inclined_top_level_is_an_extra_box() -> None:
     assert res.events == [] and res.explained == 1
 
 
-def test_what_rests_on_a_cluster_on_the_floor_is_an_obstacle_what_hangs_is_not() -> None:
+def test_what_rests_on_a_cluster_on_the_floor_is_an_obstacle_what_hangs_waits() -> None:
     alo, ahi = box("aisle-south")
     c = (alo + ahi) / 2
     c[2] = 0.0
@@ -183,8 +184,8 @@ def test_what_rests_on_a_cluster_on_the_floor_is_an_obstacle_what_hangs_is_not()
     high = rep("exceeding", c + [-0.3, -0.2, 0.40], c + [0.3, 0.25, 1.5])
     both = run([low, high])  # resting on it: one thing, from the floor up
     assert [e.kind for e in both] == [EventKind.OBSTACLE]
-    assert both[0].size[2] == pytest.approx(1.42)
-    assert run([high]) == []
+    assert both[0].size[2] == pytest.approx(1.42) and both[0].grounded
+    assert [e.grounded for e in run([high])] == [False]  # hangs: followed, not written
 
 
 def test_a_move_needs_its_old_place_seen_through_and_told_the_same_way() -> None:
@@ -219,3 +220,38 @@ def test_a_move_needs_its_old_place_seen_through_and_told_the_same_way() -> None
     steady = [conf.observe("r1", float(t), [with_delta(0.18 + 0.01 * (t % 2))])
               for t in range(4)]
     assert [len(o) for o in steady] == [0, 0, 1, 0]
+
+
+def test_a_box_does_not_slide_through_the_box_in_front_of_it() -> None:
+    front, back = box("rack-1/evac/box-02"), box("rack-1/evac/box-01")  # one lane, along y
+    y = front[0][1] - 0.1  # a slab 10 cm before the front box, as wide as the lane's boxes
+    slab = rep("exceeding", [front[0][0], y - 0.03, 1.42], [front[1][0], y + 0.03, 1.6])
+    gone = rep("missing", front[0] + 0.01, front[1] - 0.01)  # the front box told about
+    p = AssociationParams(move_radius={"box": 0.6, "pallet": 1.2, "obstacle": 1.0,
+                                       "rack": 0.15})
+    ev = associate([gone, slab], IDX, source="r1", stamp=1.0, params=p).events
+    assert ("missing", "rack-1/evac/box-02") in [(e.kind.value, e.object_id) for e in ev]
+    # 50 cm from the back box, within its reach: but the front box stands in the way
+    assert all(e.object_id != "rack-1/evac/box-01" for e in ev)
+    # once the front box is known gone, the way is clear
+    wm = WorldModel(G.copy())
+    wm.accept(ObjectEvent(kind=EventKind.MISSING, object_id="rack-1/evac/box-02",
+                          center=(0, 0, 0), last_seen=1.0))
+    ev = associate([slab], WorldIndex.of(wm.graph), source="r1", stamp=2.0, params=p).events
+    moved = [e for e in ev if e.kind is EventKind.MOVED]
+    assert [e.object_id for e in moved] == ["rack-1/evac/box-01"]
+    assert moved[0].delta is not None and moved[0].delta[1] == pytest.approx(y - back[0][1])
+
+
+def test_a_box_moves_along_its_lane() -> None:
+    oid = "rack-1/L1/box-01"  # its lane runs along y
+    lo, hi = box(oid)
+    strip = rep("missing", lo, [hi[0], lo[1] + 0.2, hi[2]])
+    # its new back end, blurred 8 cm past one side: the move is 20 cm along the lane
+    new = rep("exceeding", [lo[0], hi[1], lo[2]], [hi[0] + 0.08, hi[1] + 0.2, hi[2]])
+    (ev,) = run([strip, new])
+    assert ev.kind is EventKind.MOVED and ev.object_id == oid and ev.delta is not None
+    np.testing.assert_allclose(ev.delta, [0.0, 0.2, 0.0], atol=1e-9)
+    # a slab facing across its lane (beside the box, as wide as it is deep) is no slide
+    side = rep("exceeding", [hi[0] + 0.1, lo[1], lo[2]], [hi[0] + 0.14, hi[1], hi[2]])
+    assert all(e.kind is not EventKind.MOVED for e in run([side]))

@@ -1,0 +1,83 @@
+"""An obstacle first seen by its top (its lower part hidden) is followed while it hangs and
+written once it is seen standing; new things are placed on their evidence's box."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from octodiff.common.association import WorldIndex, associate
+from octodiff.common.change_report import ChangeKind, ChangeReport
+from octodiff.common.planner import Planner
+from octodiff.common.worldmodel import WorldModel
+from octodiff.common.worldmodel_messages import EventKind
+from octodiff.sim_feeds.world_model import sample_world_model
+
+G = sample_world_model()
+IDX = WorldIndex.of(G)
+
+
+def rep(lo: object, hi: object, centroid: object | None = None, volume: float = 0.05
+        ) -> ChangeReport:
+    a, b = np.asarray(lo, float), np.asarray(hi, float)
+    c = (a + b) / 2 if centroid is None else np.asarray(centroid, float)
+    return ChangeReport(kind=ChangeKind.EXCEEDING, center=tuple(c), volume=volume,
+                        bbox_min=tuple(a), bbox_max=tuple(b), cells=100, confidence=0.45)
+
+
+def aisle_floor() -> np.ndarray:
+    b = G.world_box("aisle-south")
+    assert b is not None
+    c = (b[0] + b[1]) / 2
+    c[2] = 0.0
+    return c
+
+
+def test_a_trolley_seen_first_by_its_top_is_written_once_seen_standing() -> None:
+    c = aisle_floor()
+    top = [rep(c + [-0.5, -0.45, 0.56], c + [0.5, 0.45, 1.04], volume=v)
+           for v in (0.027, 0.047, 0.053, 0.053, 0.053)]  # seen growing, then again
+    whole = rep(c + [-0.5, -0.45, 0.08], c + [0.5, 0.5, 1.04], volume=0.14)
+    planner = Planner(WorldModel(G.copy()))
+    stamp, written = 0.0, []
+    for r in top:  # 6 s of its top alone: followed, never written
+        stamp += 1.5
+        out = planner.cycle("r1", stamp, [r], now=stamp)
+        assert out.updates == [] and out.notifications == []
+    (track,) = planner.confirmer.tracks.values()
+    assert track.observations == 3 and not track.grounded
+    for _ in range(4):  # then whole, and again unchanged (the robot drove on)
+        stamp += 1.5
+        written += planner.cycle("r1", stamp, [whole], now=stamp).updates
+    assert len(written) == 1  # at the first cycle that saw it standing
+    e = written[0].event
+    assert e is not None and e.kind is EventKind.OBSTACLE and e.first_seen == 1.5
+    assert e.observations == 4  # its top's glimpses counted
+    assert e.center == pytest.approx(tuple(c + [0.0, 0.025, 0.56]))
+
+
+def test_what_never_comes_down_is_never_written_nor_a_person() -> None:
+    c = aisle_floor()
+    planner = Planner(WorldModel(G.copy()))
+    out = []
+    for i in range(12):  # a surface seen between two racks, seen from place to place
+        off = np.array([0.1 * (i % 4), 0.05 * (i % 3), 0.0])
+        r = rep(c + off + [-0.3, -0.2, 0.5], c + off + [0.3, 0.2 + 0.02 * i, 1.2],
+                volume=0.01 + 0.001 * i)
+        out.append(planner.cycle("r1", 1.5 * (i + 1), [r], now=1.5 * (i + 1)))
+    assert all(o.updates == [] and o.notifications == [] for o in out)
+    assert planner.confirmer.tracks  # followed all along
+
+
+def test_new_things_are_placed_on_their_evidence_box_not_its_centroid() -> None:
+    c = aisle_floor()
+    lo, hi = c + [-0.4, -0.3, 0.0], c + [0.4, 0.3, 0.9]
+    # the cells seen are its near face: their centroid sits 0.3 m off the box's centre
+    r = rep(lo, hi, centroid=c + [-0.3, 0.0, 0.45])
+    (e,) = associate([r], IDX, source="r1", stamp=1.0).events
+    assert e.kind is EventKind.OBSTACLE and e.center == pytest.approx(tuple((lo + hi) / 2))
+    wm = WorldModel(G.copy())
+    u = wm.accept(e.model_copy(update={"last_seen": 5.0}), stamp=5.0)
+    node = u.nodes[0]  # type: ignore[union-attr]
+    wlo, whi = wm.graph.world_box(node.id)  # type: ignore[misc]
+    assert np.allclose(wlo, lo, atol=1e-6) and np.allclose(whi, hi, atol=1e-6)
