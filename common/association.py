@@ -117,11 +117,11 @@ class AssociationParams(BaseModel):
                                 "shelf: ~4 cm), m")
     rack_nudge_max: float = Field(0.12, gt=0.0, description="largest move read as a nudge")
     rack_nudge_spread: float = Field(0.03, gt=0.0, description="deltas agreeing within, m")
-    shift_min: float = Field(0.027, gt=0.0, description="a rack's registered shift (against "
+    shift_min: float = Field(0.021, gt=0.0, description="a rack's registered shift (against "
                              "the model map and against its row, the smaller) that is a move, "
-                             "m: on the supermarket situations (both seeds) unmoved racks "
-                             "reach 2.0 cm under calibration error, the nudges (4.2, 4.6 cm) "
-                             "3.3 and 5.0 cm")
+                             "m: on 19 draws of the supermarket situations, mount calibrated, "
+                             "no unmoved rack held more than 1.53 cm over 4 s, and the 3.0-5.0 "
+                             "cm nudges held 2.63 cm and more")
     same_thing_gap: float = Field(0.15, ge=0.0, description="an unexplained cluster outside "
                                   "racks this close to a known obstacle is more of it, m")
     structure_fit: float = Field(0.75, gt=0.0, le=1.0, description="share of a report "

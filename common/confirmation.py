@@ -30,7 +30,9 @@ An obstacle candidate that hangs in the air (``ObjectEvent.grounded`` false: not
 under it yet) is followed like any other, its observations counted, but written (or called
 a person) only in a cycle whose evidence stands on the floor: a trolley whose lower part
 was hidden at first is written once the robot sees it whole, the glimpses of its top
-counted; a surface seen between two racks never is.
+counted; a surface seen between two racks never is. In a cycle where a track has evidence
+that stands, what hangs beside it is not part of its evidence (a walker's torso blob over
+its legs' must not make the legs' left-over trail grow).
 
 A new-thing track within ``same_thing_gap`` of one already written is part of that thing
 (two clusters of one trolley) and not written again. A new-thing track whose position
@@ -157,6 +159,7 @@ class Confirmer:
         for notifications, each once."""
         seen: set[tuple[str, str]] = set()
         evidence: dict[tuple[str, str], set[Evidence]] = {}
+        hanging: dict[tuple[str, str], set[Evidence]] = {}  # what hangs, kept apart
         certain: set[tuple[str, str]] = set()
         grounded: dict[tuple[str, str], bool] = {}
         for e in events:
@@ -173,9 +176,9 @@ class Confirmer:
             elif not t.supporters and not t.emitted:
                 # every robot had stopped seeing it: a flicker starts over
                 t.observations, t.first_seen = 0, stamp
-            evidence.setdefault(key, set()).add(  # rounded: the same report, not its noise
-                (round(e.volume, 9), round(e.confidence, 4),
-                 (round(e.size[0], 6), round(e.size[1], 6), round(e.size[2], 6))))
+            (evidence if e.grounded else hanging).setdefault(key, set()).add(
+                (round(e.volume, 9), round(e.confidence, 4),  # rounded: the same report,
+                 (round(e.size[0], 6), round(e.size[1], 6), round(e.size[2], 6))))  # not noise
             if e.confidence >= self.params.certain:
                 certain.add(key)
             grounded[key] = grounded.get(key, False) or e.grounded
@@ -207,7 +210,9 @@ class Confirmer:
             # something that moved on), not another observation
             t = self.tracks[key]
             t.grounded = grounded[key]
-            said = frozenset(evidence[key])
+            # what hangs counts only while nothing of the track stands (a trolley's top seen
+            # alone); next to what stands it is no growth (a walker's torso over its legs)
+            said = frozenset(evidence[key] if t.grounded else hanging[key])
             before = t.evidence.get(robot)
             repeat_counts = t.object_id is not None and self.params.repeats_count_for_objects
             if t.observations == 0 or key in certain or (said == before and repeat_counts) or (

@@ -71,7 +71,7 @@ class WorldModelParams(BaseModel):
     empty_ratio: float = Field(0.15, ge=0.0, le=1.0)
 
     #: a rack's registered shift that is a move (against the model map and its row), m
-    shift_min: float = Field(0.027, gt=0.0)
+    shift_min: float = Field(0.021, gt=0.0)
     #: clusters of one new thing: an unexplained cluster this close to a known obstacle is
     #: more of it (association), a new-thing track this close to one written is part of it
     #: (confirmation), m

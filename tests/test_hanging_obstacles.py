@@ -81,3 +81,17 @@ def test_new_things_are_placed_on_their_evidence_box_not_its_centroid() -> None:
     node = u.nodes[0]  # type: ignore[union-attr]
     wlo, whi = wm.graph.world_box(node.id)  # type: ignore[misc]
     assert np.allclose(wlo, lo, atol=1e-6) and np.allclose(whi, hi, atol=1e-6)
+
+
+def test_what_hangs_beside_what_stands_is_no_growth() -> None:
+    c = aisle_floor()
+    legs = rep(c + [-0.2, -0.1, 0.12], c + [0.2, 0.1, 0.48], volume=0.006)  # left behind
+    planner = Planner(WorldModel(G.copy()))
+    out = []
+    for i in range(8):  # the torso blob above, a little different every cycle
+        torso = rep(c + [-0.3, -0.15, 0.7], c + [0.3, 0.15 + 0.02 * i, 1.45],
+                    volume=0.02 + 0.002 * i)
+        out.append(planner.cycle("r1", 1.5 * (i + 1), [legs, torso], now=1.5 * (i + 1)))
+    assert all(o.updates == [] for o in out)
+    (track,) = planner.confirmer.tracks.values()
+    assert track.grounded and track.observations == 1  # the legs' report only repeated
