@@ -26,7 +26,9 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    horizontal axis where it stays within O's extent, 0 (the reports show different parts
    of O: a strip against a face); where it stays within on both, the difference of the
    reports' box centres. Floor and shelf objects slide on their support: a pair more than
-   ``slide_dz_max`` apart in height is no move, and a move's z is kept 0. Several objects of
+   ``slide_dz_max`` apart in height is no move, and a move's z is kept 0. A box whose level
+   gives ``lanes`` moves in its lane: its move is the part along the lane (the sides of a
+   new place blur a cell or two sideways). Several objects of
    one rack moving by the same small delta, or structure evidence on both sides, are the
    **rack nudged**. Other exceeding reports inside the moved box are more of its new place
    (one move, no extra box), and all of them together say where it went.
@@ -44,7 +46,8 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    its rack (a box slid along its lane may show only a strip of its new place: its new
    front, or the top of its new back end beyond the old one; the old place is hidden or
    too thin to report. A new box of exactly that width put right next to it would read the
-   same).
+   same). The slab must face along the box's lane (if its level gives one), and the way
+   there must be clear: no other present box in between.
    Otherwise (nor a rack part: a slab no thicker than ``structure_margin`` that close to
    one of a part's faces across its thin axis is that part's surface seen off, and so is a
    report ``structure_fit`` inside one) it is,
@@ -134,8 +137,9 @@ class AssociationParams(BaseModel):
                                      "(a trolley's two sides; not a walker's trail), m")
     floor_gap: float = Field(0.3, ge=0.0, description="an obstacle stands on the floor (z 0 "
                              "of the site frame): an unexplained cluster outside the racks "
-                             "whose bottom is higher than this is no obstacle (a surface "
-                             "seen in the gap between two racks), m")
+                             "whose bottom is higher than this, resting on nothing that "
+                             "stands, hangs: followed, not written until seen standing (a "
+                             "surface seen in the gap between two racks never is), m")
     structure_margin: float = Field(0.1, ge=0.0, description="an exceeding slab no thicker "
                                     "than this (across x or y) within this of a rack part is "
                                     "the part's own surface (seen a few cm off, or nudged "
@@ -231,8 +235,9 @@ class WorldIndex:
         present, fill = self.present.copy(), self.fill.copy()
         for n in changed:
             o = old.get(n.id)
-            if o is None or (o.name, o.parent, o.origin, o.bounding_volume) != (
-                    n.name, n.parent, n.origin, n.bounding_volume):
+            if o is None or (o.name, o.parent, o.origin, o.bounding_volume,
+                             o.properties.get("lanes")) != (
+                    n.name, n.parent, n.origin, n.bounding_volume, n.properties.get("lanes")):
                 return None
             k = pos.get(n.id)
             if k is None:  # not indexed before, and nothing that decides that changed
@@ -348,7 +353,7 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, racks: set[s
     reach = p.move_radius.get("box", 0.3)
     ok = width & height & (np.abs(d) >= p.face_min_shift) & (np.abs(d) <= reach)
     best: tuple[int, float] | None = None  # (box, signed shift)
-    others = index.lo[boxes][index.present[boxes]], index.hi[boxes][index.present[boxes]]
+    others = lo, hi  # the present boxes (select's default)
     for i in np.flatnonzero(ok).tolist():
         k = int(boxes[i])
         if k in skip or index.rack[k] not in racks:
@@ -607,6 +612,7 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     # 6. new things
     obstacles = index.select(("obstacle",))
     all_racks = index.select(("rack",), present=None)
+    stands = _standing(exceeding, p.floor_gap, g)
     reported = moved | {k for _x, k in miss_obj}  # boxes this cycle already told about
     for j, x in enumerate(exceeding):
         if x.used:
@@ -641,17 +647,36 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         else:
             # what hangs in the air outside every rack stands on nothing (yet): a surface
             # seen between two racks, or the top of a thing whose lower part is still hidden
-            hangs = float(x.lo[2]) > p.floor_gap and not any(
-                y is not x and float(y.lo[2]) < float(x.lo[2]) <= float(y.hi[2]) + g
-                and bool(np.all(np.minimum(x.hi[:2], y.hi[:2]) > np.maximum(x.lo[:2],
-                                                                            y.lo[:2])))
-                for y in exceeding)
             out.events.append(_event(EventKind.OBSTACLE, x, source=source, stamp=stamp,
                                      name="obstacle", center=(x.lo + x.hi) / 2,
-                                     grounded=not hangs))
+                                     grounded=bool(stands[j])))
     out.events = _join(out.events, EventKind.EXTRA, p.same_thing_gap)
     out.events = _join(out.events, EventKind.OBSTACLE, p.same_thing_gap, p.obstacle_max_size)
     return out
+
+
+def _standing(reports: Sequence[_Report], floor_gap: float, gap: float
+              ) -> npt.NDArray[np.bool_]:
+    """Which reports stand: on the floor (bottom within ``floor_gap``), or resting on one
+    that stands (its bottom within ``gap`` above that one's top, overlapping it in x and y),
+    down to the floor: two clusters stacked in the air both hang."""
+    n = len(reports)
+    out = np.zeros(n, bool)
+    if n == 0:
+        return out
+    lo = np.array([x.lo for x in reports])
+    hi = np.array([x.hi for x in reports])
+    over = np.all(np.minimum(hi[:, None, :2], hi[None, :, :2])
+                  > np.maximum(lo[:, None, :2], lo[None, :, :2]), axis=2)
+    # on[i, j]: report i rests on report j
+    on = over & (lo[None, :, 2] < lo[:, None, 2]) & (lo[:, None, 2] <= hi[None, :, 2] + gap)
+    np.fill_diagonal(on, False)
+    out = lo[:, 2] <= floor_gap
+    while True:  # at most n rounds: each adds a report or stops
+        more = out | np.any(on & out[None, :], axis=1)
+        if bool(np.all(more == out)):
+            return out
+        out = more
 
 
 def _join(events: list[ObjectEvent], kind: EventKind, gap: float,

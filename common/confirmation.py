@@ -27,12 +27,15 @@ A track is confirmed (emitted once, as one merged :class:`ObjectEvent`) when
   one cycle to the next starts its count over (a move must be told the same way).
 
 An obstacle candidate that hangs in the air (``ObjectEvent.grounded`` false: nothing seen
-under it yet) is followed like any other, its observations counted, but written (or called
-a person) only in a cycle whose evidence stands on the floor: a trolley whose lower part
-was hidden at first is written once the robot sees it whole, the glimpses of its top
-counted; a surface seen between two racks never is. In a cycle where a track has evidence
-that stands, what hangs beside it is not part of its evidence (a walker's torso blob over
-its legs' must not make the legs' left-over trail grow).
+under it yet) is followed like any other, its observations counted apart, and written (or
+called a person) only while its latest evidence stands on the floor. The glimpses made
+while it hung join its count when what stands holds what hung (within
+``same_thing_gap``): a trolley whose lower part was hidden at first is written once the
+robot sees it whole, the glimpses of its top counted; a blob that hung beside what now
+stands adds nothing; a surface seen between two racks never stands. In a cycle where a
+track has evidence that stands, what hangs beside it is ignored (a walker's torso blob
+over its legs' must not make the legs' left-over trail grow, nor lift its box), and what
+stands is compared with what stood before, what hangs with what hung.
 
 A new-thing track within ``same_thing_gap`` of one already written is part of that thing
 (two clusters of one trolley) and not written again. A new-thing track whose position
@@ -63,6 +66,13 @@ __all__ = ["ConfirmationParams", "Confirmer", "Track"]
 _SPATIAL = (EventKind.EXTRA, EventKind.OBSTACLE)
 #: what a cycle said about a track: (volume, confidence, size) of each of its reports
 Evidence = tuple[float, float, tuple[float, float, float]]
+
+
+def _box_of(events: list[ObjectEvent]) -> tuple[np.ndarray, np.ndarray]:
+    """The world box holding the events' boxes."""
+    c = np.array([e.center for e in events], np.float64)
+    h = np.array([e.size for e in events], np.float64) / 2
+    return (c - h).min(axis=0), (c + h).max(axis=0)
 
 
 def _volume(said: frozenset[Evidence] | None) -> float:
@@ -122,6 +132,8 @@ class Track:
     emitted: bool = False
     person: bool = False
     grounded: bool = True  # its last cycle's evidence stands on something (obstacles)
+    #: while it hangs: the box of what hung, the observations made, since when
+    hung: tuple[tuple[np.ndarray, np.ndarray], int, float] | None = None
 
     def support(self) -> int:
         return len(self.supporters)
@@ -157,78 +169,106 @@ class Confirmer:
         """One comparison cycle of ``robot`` (all its current observations). Returns the
         events confirmed by it: writing events for the World Model and ``PERSON`` events
         for notifications, each once."""
-        seen: set[tuple[str, str]] = set()
-        evidence: dict[tuple[str, str], set[Evidence]] = {}
-        hanging: dict[tuple[str, str], set[Evidence]] = {}  # what hangs, kept apart
-        certain: set[tuple[str, str]] = set()
-        grounded: dict[tuple[str, str], bool] = {}
+        # which track each event is about (a track made by one event is there for the next)
+        by_key: dict[tuple[str, str], list[ObjectEvent]] = {}
+        fresh: set[tuple[str, str]] = set()
         for e in events:
             if e.kind is EventKind.ROBOT:
                 continue
             key = (self._spatial_track(e) if e.kind in _SPATIAL
                    else (e.kind.value, str(e.object_id)))
-            t = self.tracks.get(key)
-            c = np.asarray(e.center, np.float64)
-            if t is None:
-                t = Track(key, e.kind, e.object_id, e.name, e.parent, stamp, stamp,
-                          first_centre=c.copy(), centre=c.copy())
-                self.tracks[key] = t
+            if key not in self.tracks:
+                c = np.asarray(e.center, np.float64)
+                self.tracks[key] = Track(key, e.kind, e.object_id, e.name, e.parent, stamp,
+                                         stamp, first_centre=c.copy(), centre=c.copy())
+                fresh.add(key)
+            by_key.setdefault(key, []).append(e)
+        seen = set(by_key)
+        for key, evs in by_key.items():
+            t = self.tracks[key]
+            # what hangs counts only while nothing of the track stands (a trolley's top
+            # seen alone); next to what stands it is ignored: no growth, no place, no size
+            # (a walker's torso blob over its legs' trail)
+            standing = [e for e in evs if e.grounded]
+            t.grounded = bool(standing)
+            evs = standing or evs
+            if key in fresh:
+                t.first_centre = np.asarray(evs[0].center, np.float64).copy()
             elif not t.supporters and not t.emitted:
                 # every robot had stopped seeing it: a flicker starts over
-                t.observations, t.first_seen = 0, stamp
-            (evidence if e.grounded else hanging).setdefault(key, set()).add(
-                (round(e.volume, 9), round(e.confidence, 4),  # rounded: the same report,
-                 (round(e.size[0], 6), round(e.size[1], 6), round(e.size[2], 6))))  # not noise
-            if e.confidence >= self.params.certain:
-                certain.add(key)
-            grounded[key] = grounded.get(key, False) or e.grounded
-            seen.add(key)
-            t.last_seen = max(t.last_seen, stamp)
-            t.supporters.add(robot)
-            t.withdrawn.discard(robot)
-            t.seen_by.add(robot)
-            t.centre = c
-            t.wander = max(t.wander, float(np.linalg.norm((c - t.first_centre)[:2])))
-            if t.kind in _SPATIAL:
-                self._follow(t, e, stamp)
-            t.size = np.maximum(t.size, np.asarray(e.size, np.float64))
-            t.volume = max(t.volume, e.volume)
-            t.confidence = max(t.confidence, e.confidence)
-            if e.delta is not None:
-                d = np.asarray(e.delta, np.float64)
-                was = t.deltas.get(robot)
-                if was is not None and not t.emitted and float(
-                        np.linalg.norm(d - was)) > self.params.agree_tolerance:
-                    # the robot tells another move than last cycle: its story starts over
-                    t.observations, t.first_seen = 0, stamp
-                t.deltas[robot] = d
-            if t.kind is EventKind.OBSTACLE and e.kind is EventKind.EXTRA:
-                t.kind, t.name = e.kind, e.name
-        for key in seen:
+                t.observations, t.first_seen, t.hung = 0, stamp, None
+            for e in evs:
+                self._take(t, e, robot, stamp)
+            box = _box_of(evs)
+            if t.grounded and t.hung is not None:
+                # its glimpses while it hung were of it only if what stands now holds them
+                # (a trolley seen whole under its top), not if they hung beside it
+                (hlo, hhi), n, since = t.hung
+                g = self.params.same_thing_gap
+                if bool(np.all(box[0] - g <= hlo) and np.all(hhi <= box[1] + g)):
+                    t.observations += n
+                elif t.observations == 0:
+                    t.first_seen = stamp
+                t.hung = None
             # the same uncertain evidence again is the same map content re-compared (nothing
             # new was seen there: a surface seen once from a grazing angle, a trail left by
-            # something that moved on), not another observation
-            t = self.tracks[key]
-            t.grounded = grounded[key]
-            # what hangs counts only while nothing of the track stands (a trolley's top seen
-            # alone); next to what stands it is no growth (a walker's torso over its legs)
-            said = frozenset(evidence[key] if t.grounded else hanging[key])
-            before = t.evidence.get(robot)
+            # something that moved on), not another observation; what stands is compared
+            # with what stood, what hangs with what hung
+            said = frozenset(  # rounded: the same report, not its noise
+                (round(e.volume, 9), round(e.confidence, 4),
+                 (round(e.size[0], 6), round(e.size[1], 6), round(e.size[2], 6)))
+                for e in evs)
+            slot = robot if t.grounded else f"{robot} (hanging)"
+            before = t.evidence.get(slot)
             repeat_counts = t.object_id is not None and self.params.repeats_count_for_objects
-            if t.observations == 0 or key in certain or (said == before and repeat_counts) or (
-                    said != before and _volume(said) >= _volume(before)):
-                t.observations += 1
-            t.evidence[robot] = said
+            certain = any(e.confidence >= self.params.certain for e in evs)
+            hung = t.hung[1] if t.hung is not None else 0
+            first = (t.observations if t.grounded else hung) == 0
+            counts = first or certain or (said == before and repeat_counts) or (
+                said != before and _volume(said) >= _volume(before))
+            if t.grounded:
+                t.observations += int(counts)
+            else:  # kept apart until it stands
+                lo, hi = box if t.hung is None else (np.minimum(t.hung[0][0], box[0]),
+                                                      np.maximum(t.hung[0][1], box[1]))
+                t.hung = ((lo, hi), hung + int(counts),
+                          stamp if t.hung is None else t.hung[2])
+            t.evidence[slot] = said
         for key in self._by_robot.get(robot, set()) - seen:
-            t = self.tracks.get(key)
-            if t is not None:
-                t.supporters.discard(robot)
-                t.withdrawn.add(robot)
+            gone = self.tracks.get(key)
+            if gone is not None:
+                gone.supporters.discard(robot)
+                gone.withdrawn.add(robot)
         self._by_robot[robot] = seen
         out = [ev for t in sorted(self.tracks.values(), key=lambda t: t.key)
                if (ev := self._maybe_emit(t)) is not None]
         self._expire(stamp)
         return out
+
+    def _take(self, t: Track, e: ObjectEvent, robot: str, stamp: float) -> None:
+        """Fold one of this cycle's events into its track."""
+        c = np.asarray(e.center, np.float64)
+        t.last_seen = max(t.last_seen, stamp)
+        t.supporters.add(robot)
+        t.withdrawn.discard(robot)
+        t.seen_by.add(robot)
+        t.centre = c
+        t.wander = max(t.wander, float(np.linalg.norm((c - t.first_centre)[:2])))
+        if t.kind in _SPATIAL:
+            self._follow(t, e, stamp)
+        t.size = np.maximum(t.size, np.asarray(e.size, np.float64))
+        t.volume = max(t.volume, e.volume)
+        t.confidence = max(t.confidence, e.confidence)
+        if e.delta is not None:
+            d = np.asarray(e.delta, np.float64)
+            was = t.deltas.get(robot)
+            if was is not None and not t.emitted and float(
+                    np.linalg.norm(d - was)) > self.params.agree_tolerance:
+                # the robot tells another move than last cycle: its story starts over
+                t.observations, t.first_seen = 0, stamp
+            t.deltas[robot] = d
+        if t.kind is EventKind.OBSTACLE and e.kind is EventKind.EXTRA:
+            t.kind, t.name = e.kind, e.name
 
     def _follow(self, t: Track, e: ObjectEvent, stamp: float) -> None:
         """Keep a new thing's still window: its centre may leave ``still_radius`` of the
@@ -257,7 +297,7 @@ class Confirmer:
         p = self.params
         if t.emitted or not t.supporters:
             return None
-        if t.kind is EventKind.OBSTACLE and not t.grounded:
+        if t.kind in _SPATIAL and not t.grounded:
             return None  # hangs in the air: followed (its glimpses count), not yet written
         if t.kind in _SPATIAL and t.wander > p.person_motion:
             t.person = True

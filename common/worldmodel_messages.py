@@ -69,9 +69,11 @@ class ObjectEvent(BaseModel):
     observations: int = Field(1, ge=0)  # comparison cycles that reported it
     first_seen: FiniteFloat = 0.0  # sensor time
     last_seen: FiniteFloat = 0.0
-    #: an obstacle candidate's evidence stands on the floor (or on other evidence); one that
-    #: hangs in the air is followed but not written until it is seen standing
-    grounded: bool = True
+    #: an obstacle candidate's evidence stands on the floor (or on other evidence that
+    #: does); one that hangs in the air is followed but not written until it is seen
+    #: standing. Only the planner's own association makes it false, and only confirmed
+    #: (standing) events are sent, so it stays off the wire
+    grounded: bool = Field(True, exclude=True)
 
     def describe(self) -> str:
         """One line for people: ``box rack-1/L1/box-03 moved 12 cm along +x``."""

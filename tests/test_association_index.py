@@ -20,6 +20,7 @@ def same(a: WorldIndex, b: WorldIndex) -> None:
     np.testing.assert_array_equal(a.fill, b.fill)
     np.testing.assert_array_equal(a.lo, b.lo)
     np.testing.assert_array_equal(a.hi, b.hi)
+    np.testing.assert_array_equal(a.lane, b.lane)
     for names in (("box", "pallet", "obstacle"), ("rack",)):
         for present in (True, False, None):
             np.testing.assert_array_equal(a.select(names, present), b.select(names, present))
@@ -68,3 +69,15 @@ def test_select_answers_are_read_only() -> None:
     assert idx.select(("box",)) is got and got.size > 0
     with pytest.raises(ValueError):
         got[0] = 0
+
+
+def test_a_changed_lane_is_not_patched() -> None:
+    g = sample_world_model()
+    idx = WorldIndex.of(g)
+    level = g["rack-1/L1"]
+    turned = level.model_copy(update={"properties": {**level.properties, "lanes": "x"}})
+    g2 = g.copy()
+    g2.put(turned)
+    assert idx.patched(g, g2, [turned]) is None  # the boxes' lanes changed: rebuild
+    k = WorldIndex.of(g2).ids.index(BOX)
+    assert abs(WorldIndex.of(g2).lane[k][0]) == 1.0 and abs(idx.lane[k][1]) == 1.0

@@ -45,7 +45,7 @@ def test_a_trolley_seen_first_by_its_top_is_written_once_seen_standing() -> None
         out = planner.cycle("r1", stamp, [r], now=stamp)
         assert out.updates == [] and out.notifications == []
     (track,) = planner.confirmer.tracks.values()
-    assert track.observations == 3 and not track.grounded
+    assert track.hung is not None and track.hung[1] == 3 and not track.grounded
     for _ in range(4):  # then whole, and again unchanged (the robot drove on)
         stamp += 1.5
         written += planner.cycle("r1", stamp, [whole], now=stamp).updates
@@ -60,13 +60,22 @@ def test_what_never_comes_down_is_never_written_nor_a_person() -> None:
     c = aisle_floor()
     planner = Planner(WorldModel(G.copy()))
     out = []
-    for i in range(12):  # a surface seen between two racks, seen from place to place
-        off = np.array([0.1 * (i % 4), 0.05 * (i % 3), 0.0])
-        r = rep(c + off + [-0.3, -0.2, 0.5], c + off + [0.3, 0.2 + 0.02 * i, 1.2],
+    for i in range(12):  # a surface between two racks, seen more every cycle, still
+        off = np.array([0.01 * (i % 3), 0.01 * (i % 2), 0.0])
+        r = rep(c + off + [-0.3, -0.2, 0.5], c + off + [0.3, 0.2 + 0.005 * i, 1.2],
                 volume=0.01 + 0.001 * i)
         out.append(planner.cycle("r1", 1.5 * (i + 1), [r], now=1.5 * (i + 1)))
+    assert all(o.updates == [] for o in out)
+    (track,) = planner.confirmer.tracks.values()
+    assert track.hung is not None and track.hung[1] >= 3  # followed all along
+    assert track.observations == 0 and not track.grounded
+    # one that wanders off, still in the air, is not called a person either
+    out = []
+    for i in range(6):
+        off = np.array([0.35 * i, 0.0, 0.0])
+        r = rep(c + off + [-0.2, -0.2, 0.6], c + off + [0.2, 0.2, 1.4], volume=0.02)
+        out.append(planner.cycle("r1", 30.0 + 1.5 * i, [r], now=30.0 + 1.5 * i))
     assert all(o.updates == [] and o.notifications == [] for o in out)
-    assert planner.confirmer.tracks  # followed all along
 
 
 def test_new_things_are_placed_on_their_evidence_box_not_its_centroid() -> None:
@@ -86,12 +95,38 @@ def test_new_things_are_placed_on_their_evidence_box_not_its_centroid() -> None:
 def test_what_hangs_beside_what_stands_is_no_growth() -> None:
     c = aisle_floor()
     legs = rep(c + [-0.2, -0.1, 0.12], c + [0.2, 0.1, 0.48], volume=0.006)  # left behind
+
+    def torso(i: int) -> ChangeReport:  # the blob above: a little different every cycle,
+        r = rep(c + [-0.3, -0.15, 0.7], c + [0.3, 0.15 + 0.02 * i, 1.45],  # and certain
+                volume=0.02 + 0.002 * i)
+        return r.model_copy(update={"confidence": 0.72})
+
+    for legs_every in (1, 2):  # the legs seen every cycle, or every other one
+        planner = Planner(WorldModel(G.copy()))
+        out = []
+        for i in range(8):
+            reps = [legs, torso(i)] if i % legs_every == 0 else [torso(i)]
+            out.append(planner.cycle("r1", 1.5 * (i + 1), reps, now=1.5 * (i + 1)))
+        assert all(o.updates == [] for o in out), legs_every
+        (track,) = planner.confirmer.tracks.values()
+        assert track.observations <= 2  # the legs' report only repeated
+
+
+def test_an_obstacle_is_written_where_it_stands_and_a_stack_in_the_air_hangs() -> None:
+    c = aisle_floor()
     planner = Planner(WorldModel(G.copy()))
-    out = []
-    for i in range(8):  # the torso blob above, a little different every cycle
-        torso = rep(c + [-0.3, -0.15, 0.7], c + [0.3, 0.15 + 0.02 * i, 1.45],
-                    volume=0.02 + 0.002 * i)
-        out.append(planner.cycle("r1", 1.5 * (i + 1), [legs, torso], now=1.5 * (i + 1)))
-    assert all(o.updates == [] for o in out)
-    (track,) = planner.confirmer.tracks.values()
-    assert track.grounded and track.observations == 1  # the legs' report only repeated
+    written = []
+    for i in range(5):  # a box on the floor seen more fully, a blob hanging above it
+        base = rep(c + [-0.3, -0.2, 0.0], c + [0.3, 0.2 + 0.02 * i, 0.5], volume=0.05 + 0.01 * i)
+        above = rep(c + [-0.2, -0.1, 0.8], c + [0.2, 0.1, 1.5], volume=0.01)
+        written += planner.cycle("r1", 1.5 * (i + 1), [base, above], now=1.5 * (i + 1)).updates
+    (u,) = written
+    assert u.event is not None and u.event.center[2] == pytest.approx(0.25)
+    assert u.event.size[2] == pytest.approx(0.5)
+    # two clusters stacked in the air both hang: neither stands on the floor
+    low = rep(c + [-0.3, -0.2, 0.6], c + [0.3, 0.2, 0.9])
+    high = rep(c + [-0.3, -0.2, 0.92], c + [0.3, 0.2, 1.4])
+    ev = associate([low, high], IDX, source="r1", stamp=1.0).events
+    assert ev and all(not e.grounded for e in ev)
+    # and the grounded flag stays off the wire (only standing events are ever sent)
+    assert "grounded" not in ev[0].model_dump()

@@ -252,6 +252,11 @@ def test_a_box_moves_along_its_lane() -> None:
     (ev,) = run([strip, new])
     assert ev.kind is EventKind.MOVED and ev.object_id == oid and ev.delta is not None
     np.testing.assert_allclose(ev.delta, [0.0, 0.2, 0.0], atol=1e-9)
-    # a slab facing across its lane (beside the box, as wide as it is deep) is no slide
+    # a slab facing across its lane (beside the box, as wide as it is deep) is no slide,
+    # even with the way clear (its neighbour on that side gone)
+    wm = WorldModel(G.copy())
+    wm.accept(ObjectEvent(kind=EventKind.MISSING, object_id="rack-1/L1/box-02",
+                          center=(0, 0, 0), last_seen=1.0))
     side = rep("exceeding", [hi[0] + 0.1, lo[1], lo[2]], [hi[0] + 0.14, hi[1], hi[2]])
-    assert all(e.kind is not EventKind.MOVED for e in run([side]))
+    ev = associate([side], WorldIndex.of(wm.graph), source="r1", stamp=2.0).events
+    assert all(e.kind is not EventKind.MOVED for e in ev)
