@@ -132,8 +132,8 @@ class Track:
     emitted: bool = False
     person: bool = False
     grounded: bool = True  # its last cycle's evidence stands on something (obstacles)
-    #: while it hangs: the box of what hung, the observations made, since when
-    hung: tuple[tuple[np.ndarray, np.ndarray], int, float] | None = None
+    #: while it hangs: the box of what hung and the observations made meanwhile
+    hung: tuple[tuple[np.ndarray, np.ndarray], int] | None = None
 
     def support(self) -> int:
         return len(self.supporters)
@@ -203,7 +203,7 @@ class Confirmer:
             if t.grounded and t.hung is not None:
                 # its glimpses while it hung were of it only if what stands now holds them
                 # (a trolley seen whole under its top), not if they hung beside it
-                (hlo, hhi), n, since = t.hung
+                (hlo, hhi), n = t.hung
                 g = self.params.same_thing_gap
                 if bool(np.all(box[0] - g <= hlo) and np.all(hhi <= box[1] + g)):
                     t.observations += n
@@ -231,8 +231,7 @@ class Confirmer:
             else:  # kept apart until it stands
                 lo, hi = box if t.hung is None else (np.minimum(t.hung[0][0], box[0]),
                                                       np.maximum(t.hung[0][1], box[1]))
-                t.hung = ((lo, hi), hung + int(counts),
-                          stamp if t.hung is None else t.hung[2])
+                t.hung = ((lo, hi), hung + int(counts))
             t.evidence[slot] = said
         for key in self._by_robot.get(robot, set()) - seen:
             gone = self.tracks.get(key)
