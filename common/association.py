@@ -353,7 +353,6 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, racks: set[s
     reach = p.move_radius.get("box", 0.3)
     ok = width & height & (np.abs(d) >= p.face_min_shift) & (np.abs(d) <= reach)
     best: tuple[int, float] | None = None  # (box, signed shift)
-    others = lo, hi  # the present boxes (select's default)
     for i in np.flatnonzero(ok).tolist():
         k = int(boxes[i])
         if k in skip or index.rack[k] not in racks:
@@ -361,12 +360,12 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, racks: set[s
         if index.lane[k].any() and abs(float(index.lane[k][a])) < LANE_ALIGNED:
             continue  # the slab faces across the box's lane: it cannot have slid that way
         # the way it slid must be clear: a box does not pass through another one
-        slo, shi = index.lo[k].copy(), index.hi[k].copy()
+        slo, shi = lo[i].copy(), hi[i].copy()
         if d[i] > 0:
             slo[a], shi[a] = hi[i, a], hi[i, a] + d[i]
         else:
             slo[a], shi[a] = lo[i, a] + d[i], lo[i, a]
-        depth = np.minimum(shi, others[1]) - np.maximum(slo, others[0])
+        depth = np.minimum(shi, hi) - np.maximum(slo, lo)  # against every present box
         if bool(np.any(np.all(depth > p.margin, axis=1))):
             continue
         if best is None or abs(float(d[i])) < abs(best[1]):
@@ -660,10 +659,8 @@ def _standing(reports: Sequence[_Report], floor_gap: float, gap: float
     """Which reports stand: on the floor (bottom within ``floor_gap``), or resting on one
     that stands (its bottom within ``gap`` above that one's top, overlapping it in x and y),
     down to the floor: two clusters stacked in the air both hang."""
-    n = len(reports)
-    out = np.zeros(n, bool)
-    if n == 0:
-        return out
+    if not reports:
+        return np.zeros(0, bool)
     lo = np.array([x.lo for x in reports])
     hi = np.array([x.hi for x in reports])
     over = np.all(np.minimum(hi[:, None, :2], hi[None, :, :2])

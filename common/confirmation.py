@@ -131,9 +131,13 @@ class Track:
     evidence: dict[str, frozenset[Evidence]] = field(default_factory=dict)  # last, per robot
     emitted: bool = False
     person: bool = False
-    grounded: bool = True  # its last cycle's evidence stands on something (obstacles)
     #: while it hangs: the box of what hung and the observations made meanwhile
     hung: tuple[tuple[np.ndarray, np.ndarray], int] | None = None
+
+    @property
+    def grounded(self) -> bool:
+        """Its last cycle's evidence stands on something (obstacles; others always do)."""
+        return self.hung is None
 
     def support(self) -> int:
         return len(self.supporters)
@@ -190,7 +194,7 @@ class Confirmer:
             # seen alone); next to what stands it is ignored: no growth, no place, no size
             # (a walker's torso blob over its legs' trail)
             standing = [e for e in evs if e.grounded]
-            t.grounded = bool(standing)
+            stands = bool(standing)
             evs = standing or evs
             if key in fresh:
                 t.first_centre = np.asarray(evs[0].center, np.float64).copy()
@@ -200,7 +204,7 @@ class Confirmer:
             for e in evs:
                 self._take(t, e, robot, stamp)
             box = _box_of(evs)
-            if t.grounded and t.hung is not None:
+            if stands and t.hung is not None:
                 # its glimpses while it hung were of it only if what stands now holds them
                 # (a trolley seen whole under its top), not if they hung beside it
                 (hlo, hhi), n = t.hung
@@ -218,15 +222,15 @@ class Confirmer:
                 (round(e.volume, 9), round(e.confidence, 4),
                  (round(e.size[0], 6), round(e.size[1], 6), round(e.size[2], 6)))
                 for e in evs)
-            slot = robot if t.grounded else f"{robot} (hanging)"
+            slot = robot if stands else f"{robot} (hanging)"
             before = t.evidence.get(slot)
             repeat_counts = t.object_id is not None and self.params.repeats_count_for_objects
             certain = any(e.confidence >= self.params.certain for e in evs)
             hung = t.hung[1] if t.hung is not None else 0
-            first = (t.observations if t.grounded else hung) == 0
+            first = (t.observations if stands else hung) == 0
             counts = first or certain or (said == before and repeat_counts) or (
                 said != before and _volume(said) >= _volume(before))
-            if t.grounded:
+            if stands:
                 t.observations += int(counts)
             else:  # kept apart until it stands
                 lo, hi = box if t.hung is None else (np.minimum(t.hung[0][0], box[0]),

@@ -496,7 +496,7 @@ class OccupancyMap:
 MapLike: TypeAlias = OccupancyMap | LeafSet
 
 
-def occupied_threshold(m: OccupancyMap | LeafSet, probability: float) -> float:
+def occupied_threshold(m: MapLike, probability: float) -> float:
     """Log-odds at and above which a leaf of ``m`` is occupied: a live map's own sensor-model
     threshold, else (leaves read from a file carry no sensor model) ``probability``'s."""
     if isinstance(m, OccupancyMap):
