@@ -15,7 +15,12 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    (``back_coverage``), is that object ``RETURNED``.
 3. **Content**: a report fitting a box whose footprint it stays inside (``content_margin``
    from the box's sides) is the box's content: missing -> ``EMPTIED`` (explained if the box
-   is known empty), exceeding into an empty box -> ``FILLED``.
+   is known empty), exceeding into an empty box -> ``FILLED``. A box that holds something
+   and that no report of the cycle is about is ``EMPTIED`` too when the look inside it
+   alone says so: most of its interior seen through (``emptied_seen_through``), nothing
+   occupied there, its walls still standing (``walls_kept``). The model map may have seen
+   only a few cells of a low box's content (a grazing view over its front), too few for the
+   clusterer to keep a report; the interior the robot now sees through is the evidence.
 4. **Moved**: a missing report fitting solid O, and an exceeding report of similar volume
    (ratio within ``volume_ratio``) that no other object explains, displaced by at most
    ``move_radius``, make one ``MOVED`` (when O's view, if any, sees through at least
@@ -33,10 +38,12 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    **rack nudged**. Other exceeding reports inside the moved box are more of its new place
    (one move, no extra box), and all of them together say where it went.
 5. **Missing**: a missing report fitting solid O with no partner is O ``MISSING``, unless O
-   moved in this cycle (then it is more of O's old place), or the target map, looking inside
-   O (an :class:`~octodiff.common.object_views.ObjectView`), does not see through it
-   (``seen_through``, and ``seen_through_low`` of its lower half) or still finds it
-   occupied (``empty_ratio``): a sheet of free cells on a face seen at a grazing angle, or
+   moved in this cycle (then it is more of O's old place), or O is a box whose view shows
+   its walls still standing (``walls_kept``: what went is its content, seen a cell wider
+   than the box's inside; it is ``EMPTIED`` when rule 3's view agrees), or the target map,
+   looking inside O (an :class:`~octodiff.common.object_views.ObjectView`), does not see
+   through it (``seen_through``, and ``seen_through_low`` of its lower half) or still finds
+   it occupied (``empty_ratio``): a sheet of free cells on a face seen at a grazing angle, or
    the top layers of a box seen through above its content, is no missing object. The same
    view must show a box's content seen through before it is ``EMPTIED`` (rule 3; not low
    down: the box's walls still hide the lower part of its inside).
@@ -47,20 +54,26 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    front, or the top of its new back end beyond the old one; the old place is hidden or
    too thin to report. A new box of exactly that width put right next to it would read the
    same). The slab must face along the box's lane (if its level gives one), and the way
-   there must be clear: no other present box in between.
-   Otherwise (nor a rack part: a slab no thicker than ``structure_margin`` that close to
-   one of a part's faces across its thin axis is that part's surface seen off, and so is a
-   report ``structure_fit`` inside one) it is,
-   inside a rack's box, an ``EXTRA`` box in that rack; elsewhere, reaching down to within
-   ``floor_gap`` of the floor or resting on another exceeding report, an ``OBSTACLE``
-   candidate (the confirmer turns a candidate that moves into a ``PERSON``); one that hangs
-   in the air is a candidate not ``grounded``, which the confirmer follows but does not
-   write until it is seen standing (a surface seen between two racks never is; the top of
-   a trolley whose lower part was hidden is, once the robot sees it whole); outside racks,
-   within ``same_thing_gap`` of a known obstacle, it is more of that obstacle (one trolley seen as
-   two clusters). A cycle's extra boxes in one rack within ``same_thing_gap`` of each other
-   are one box, and its obstacles within ``same_thing_gap`` one obstacle while together no
-   wider than ``obstacle_max_size`` (one thing seen in parts; a walker's trail is longer).
+   there must be clear: no other present box in between. Likewise a **pallet pushed**
+   along the floor by less than its length may show only the part that now sticks out: a
+   standing report that starts at one of a present pallet's faces, spans its width and
+   most of its height, and reaches ``face_min_shift`` to ``move_radius`` past it is that
+   pallet moved by that much, when the pallet's own view sees through some of it
+   (``move_seen_through``: the strip it uncovered) and the way is clear.
+   Otherwise (nor a rack part: a slab no thicker than ``structure_margin`` that close to one
+   of a part's faces across its thin axis is that part's surface seen off, and so is a report
+   ``structure_fit`` inside one) it is, inside a rack's box, an ``EXTRA`` box in that rack
+   (at ``extra_min_confidence`` or more: the edge of a rack surface seen a cell off is a
+   faint report); elsewhere, reaching down to within ``floor_gap`` of the floor or resting on
+   another exceeding report, an ``OBSTACLE`` candidate (the confirmer turns a candidate that
+   moves into a ``PERSON``); one that hangs in the air is a candidate not ``grounded``, which
+   the confirmer follows but does not write until it is seen standing (a surface seen between
+   two racks never is; the top of a trolley whose lower part was hidden is, once the robot
+   sees it whole); outside racks, within ``same_thing_gap`` of a known obstacle, it is more
+   of that obstacle (one trolley seen as two clusters). A cycle's extra boxes in one rack
+   within ``same_thing_gap`` of each other are one box, and its obstacles within
+   ``same_thing_gap`` one obstacle while together no wider than ``obstacle_max_size`` (one
+   thing seen in parts; a walker's trail is longer).
    A new thing's event is centred on its report's box, not on its cells' centroid (which
    leans to the faces seen): the World Model writes a node of that box there, and the
    confirmer's still window compares those boxes.
@@ -166,6 +179,28 @@ class AssociationParams(BaseModel):
                                      "0.05-0.36, a face seen off by a cell 0.00")
     empty_ratio: float = Field(0.15, ge=0.0, le=1.0, description="largest occupied share of "
                                "the known interior of an object reported missing")
+    extra_min_confidence: float = Field(0.35, ge=0.0, le=1.0, description="a new box in a "
+                                        "rack needs a report at least this confident (its "
+                                        "cells' occupancy): on 28 draws of the situations "
+                                        "the new boxes confirmed 0.39-0.71, the slivers of "
+                                        "rack surfaces seen a cell off written as new boxes "
+                                        "0.24-0.31 (and one 0.50)")
+    content_seen_through: float = Field(0.30, ge=0.0, le=1.0, description="share of a "
+                                        "box's interior the target must see through before "
+                                        "a report on its content makes it emptied: on 28 "
+                                        "draws of the situations no unchanged box reached "
+                                        "0.30 (at most 0.29, one cycle), the emptied boxes "
+                                        "confirmed on a report 0.35-0.98")
+    emptied_seen_through: float = Field(0.45, ge=0.0, le=1.0, description="share of a "
+                                        "box's interior seen through that makes it emptied "
+                                        "from the look inside alone, no report on it: on "
+                                        "28 draws unchanged boxes at most 0.29, emptied "
+                                        "ones 0.55-0.98 on 23 of them")
+    walls_kept: float = Field(0.5, ge=0.0, le=1.0, description="share of a box's sides "
+                              "(occupied in the model, known in the target) still occupied "
+                              "that says the box stands and only its content went: on 16 "
+                              "draws emptied boxes 0.68-1.00 once 0.45 seen through, boxes "
+                              "gone at most 0.26 (seed 20's small emptied box: 0.29)")
 
 
 @dataclass
@@ -189,6 +224,7 @@ class WorldIndex:
     lo: FloatArray
     hi: FloatArray
     rack: list[str | None]  # the rack each object belongs to
+    parent: list[str | None]  # each object's parent node (a box's level)
     fill: FloatArray  # box fill (1 when not a box / unknown)
     #: world direction (unit, horizontal) of the lane a box slides in: its level's
     #: ``lanes`` axis; zero where the model says none
@@ -207,22 +243,20 @@ class WorldIndex:
         racks: list[str | None] = []
         fill = np.ones(len(ids))
         lane = np.zeros((len(ids), 3))
+        parents = [graph[i].parent for i in ids]
+        lanes: dict[str, FloatArray] = {}
         for k, i in enumerate(ids):
             chain = [i, *graph.ancestors(i)]
             racks.append(next((a for a in chain if graph[a].name == "rack"), None))
             f = graph[i].properties.get("fill")
             if isinstance(f, int | float) and not isinstance(f, bool):
                 fill[k] = float(f)
-            parent = graph[i].parent
-            axis = graph[parent].properties.get("lanes") if (
-                parent is not None and parent in graph) else None
-            if names[k] == "box" and parent is not None and axis in ("x", "y"):
-                d = graph.world_matrix(parent)[:3, "xy".index(str(axis))].copy()
-                d[2] = 0.0
-                n = float(np.linalg.norm(d))
-                if n > 1e-6:
-                    lane[k] = d / n
-        return cls(ids, names, present, lo, hi, racks, fill, lane)
+            parent = parents[k]
+            if names[k] == "box" and parent is not None and parent in graph:
+                if parent not in lanes:  # once per level, not once per box
+                    lanes[parent] = _lane_of(graph, parent)
+                lane[k] = lanes[parent]
+        return cls(ids, names, present, lo, hi, racks, parents, fill, lane)
 
     def patched(self, old: SceneGraph, new: SceneGraph, changed: Iterable[SceneNode]
                 ) -> WorldIndex | None:
@@ -246,11 +280,17 @@ class WorldIndex:
             f = n.properties.get("fill")
             fill[k] = float(f) if isinstance(f, int | float) and not isinstance(f, bool) else 1.0
         return WorldIndex(list(self.ids), list(self.names), present, self.lo, self.hi,
-                          list(self.rack), fill, self.lane)
+                          list(self.rack), list(self.parent), fill, self.lane)
 
     def solid_boxes(self) -> dict[str, tuple[FloatArray, FloatArray]]:
         """World boxes of the present solids (what can go missing), by id."""
         return {self.ids[k]: (self.lo[k], self.hi[k]) for k in self.select(SOLID_NAMES)}
+
+    def content_boxes(self) -> dict[str, tuple[FloatArray, FloatArray]]:
+        """World boxes of the present boxes that hold something (fill > 0): what can be
+        found emptied from a look inside alone (association rule 3), by id."""
+        return {self.ids[k]: (self.lo[k], self.hi[k]) for k in self.select(("box",))
+                if self.fill[k] > 0}
 
     def select(self, names: Sequence[str], present: bool | None = True) -> npt.NDArray[np.intp]:
         key = (tuple(names), present)
@@ -377,11 +417,78 @@ def _face_move(x: _Report, index: WorldIndex, p: AssociationParams, racks: set[s
     return best[0], delta
 
 
+def _pushed_out(x: _Report, index: WorldIndex, p: AssociationParams, skip: set[int],
+                seen: Mapping[str, ObjectView]) -> tuple[int, FloatArray] | None:
+    """A pallet pushed along the floor seen by the part that now sticks out (rule 6):
+    exceeding report ``x`` that starts at one of a present pallet's faces (within
+    ``face_width``), spans the pallet's width along that face (both ends within
+    ``face_width``) and most of its height, and reaches ``face_min_shift`` to the smaller of
+    ``move_radius`` and the pallet's length past it. A push shorter than the pallet leaves it
+    over most of its old place; the strip it uncovered can be too thin, or hidden, to
+    report. The pallet's own view must see through some of it (``move_seen_through``: the
+    uncovered strip), and no other present solid may lie in the way. Returns (pallet,
+    delta: how far the report reaches past the face)."""
+    pallets = index.select(("pallet",))
+    if pallets.size == 0:
+        return None
+    w = p.face_width
+    ext = x.hi - x.lo
+    best: tuple[int, FloatArray] | None = None
+    solids = index.select(SOLID_NAMES)
+    for k in pallets.tolist():
+        v = seen.get(index.ids[k])
+        if k in skip or v is None or v.seen_through_share < p.move_seen_through:
+            continue
+        lo, hi = index.lo[k], index.hi[k]
+        zin = min(float(x.hi[2]), float(hi[2])) - max(float(x.lo[2]), float(lo[2]))
+        if zin < 0.5 * float(hi[2] - lo[2]) or zin < 0.5 * float(ext[2]):
+            continue
+        for a in (0, 1):
+            b = 1 - a
+            if abs(float(x.lo[b] - lo[b])) > w or abs(float(x.hi[b] - hi[b])) > w:
+                continue
+            if abs(float(x.lo[a] - hi[a])) <= w:  # starts at its far face, reaches on
+                d = float(x.hi[a] - hi[a])
+            elif abs(float(x.hi[a] - lo[a])) <= w:
+                d = float(x.lo[a] - lo[a])
+            else:
+                continue
+            reach = min(p.move_radius.get("pallet", 1.2), float(hi[a] - lo[a]))
+            if not p.face_min_shift <= abs(d) <= reach:
+                continue
+            # the way must be clear: no other present solid where it went
+            slo, shi = lo.copy(), hi.copy()
+            slo[a], shi[a] = lo[a] + min(d, 0.0), hi[a] + max(d, 0.0)
+            others = solids[solids != k]
+            depth = np.minimum(shi, index.hi[others]) - np.maximum(slo, index.lo[others])
+            if bool(np.any(np.all(depth > p.margin, axis=1))):
+                continue
+            delta = np.zeros(3)
+            delta[a] = d
+            if best is None or abs(d) < abs(float(best[1][a])):
+                best = (k, delta)
+    return best
+
+
+def _lane_of(graph: SceneGraph, level: str) -> FloatArray:
+    """World direction (unit, horizontal) of the ``lanes`` axis of ``level``; zero when it
+    gives none (or a vertical one)."""
+    axis = graph[level].properties.get("lanes")
+    out = np.zeros(3)
+    if axis in ("x", "y"):
+        d = graph.world_matrix(level)[:3, "xy".index(str(axis))].copy()
+        d[2] = 0.0
+        n = float(np.linalg.norm(d))
+        if n > 1e-6:
+            out = d / n
+    return out
+
+
 def _event(kind: EventKind, rep: _Report | None, *, source: str, stamp: float,
            object_id: str | None = None, name: str = "object", parent: str | None = None,
            delta: FloatArray | None = None, center: FloatArray | None = None,
            size: FloatArray | None = None, volume: float | None = None,
-           grounded: bool = True) -> ObjectEvent:
+           confidence: float | None = None, grounded: bool = True) -> ObjectEvent:
     c = center if center is not None else (rep.c if rep is not None else np.zeros(3))
     s = size if size is not None else (rep.hi - rep.lo if rep is not None else np.zeros(3))
     return ObjectEvent(
@@ -390,7 +497,8 @@ def _event(kind: EventKind, rep: _Report | None, *, source: str, stamp: float,
         size=(float(s[0]), float(s[1]), float(s[2])),
         delta=None if delta is None else (float(delta[0]), float(delta[1]), float(delta[2])),
         volume=float(volume if volume is not None else (rep.r.volume if rep else 0.0)),
-        confidence=float(rep.r.confidence) if rep is not None else 1.0,
+        confidence=float(confidence if confidence is not None else (
+            rep.r.confidence if rep is not None else 1.0)),
         sources=(source,) if source else (), observations=1, first_seen=stamp,
         last_seen=stamp, grounded=grounded)
 
@@ -418,11 +526,26 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         if v is None:
             return True
         low = v.seen_through_low_share
-        ok = v.seen_through_share >= p.seen_through and v.occupied_share <= p.empty_ratio \
+        need = p.seen_through if whole else p.content_seen_through
+        ok = v.seen_through_share >= need and v.occupied_share <= p.empty_ratio \
             and (not whole or low is None or low >= p.seen_through_low)
         if not ok:
             out.not_seen_through += 1
         return ok
+
+    def walls_stand(k: int) -> bool:
+        """Does the view of box k show its walls still there (an emptied box, not a box
+        gone)? False without a view or with no wall cell known."""
+        v = seen.get(index.ids[k])
+        kept = None if v is None else v.walls_kept_share
+        return kept is not None and kept >= p.walls_kept
+
+    def seen_emptied(v: ObjectView) -> bool:
+        """Does the view alone show a box emptied: clearly seen through (more than an
+        unchanged box seen over its content ever is), nothing inside, walls not gone?"""
+        kept = v.walls_kept_share
+        return v.seen_through_share >= p.emptied_seen_through \
+            and v.occupied_share <= p.empty_ratio and (kept is None or kept >= p.walls_kept)
 
     reps = [_Report(r, np.asarray(r.bbox_min, float), np.asarray(r.bbox_max, float),
                     np.asarray(r.center, float)) for r in reports]
@@ -477,6 +600,7 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             x.used = True
     # 3. content of boxes; remember which solid each remaining missing report fits
     miss_obj: list[tuple[_Report, int]] = []
+    told: set[int] = set()  # solids a report of this cycle is about
     old_places = list((vacated or {}).values())
     vlo = np.asarray([b[0] for b in old_places], np.float64).reshape(-1, 3)
     vhi = np.asarray([b[1] for b in old_places], np.float64).reshape(-1, 3)
@@ -493,6 +617,7 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         if k is None:
             continue
         if index.names[k] == "box" and inside_sides(x, k):
+            told.add(k)
             if index.fill[k] <= 0:  # the content of a box known to be empty: in the model
                 out.explained += 1
             elif gone(k, whole=False):
@@ -603,6 +728,14 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             continue
         if k in moved:
             out.explained += 1
+        elif index.names[k] == "box" and index.fill[k] > 0 and walls_stand(k):
+            # its walls stand: not gone; emptied if clearly seen so (a report over the rim:
+            # the content's top seen a cell wide), else a box seen over its content
+            if seen_emptied(seen[index.ids[k]]):
+                out.events.append(_event(EventKind.EMPTIED, x, source=source, stamp=stamp,
+                                         object_id=index.ids[k], name="box"))
+            else:
+                out.not_seen_through += 1
         elif gone(k):
             out.events.append(_event(EventKind.MISSING, x, source=source, stamp=stamp,
                                      object_id=index.ids[k], name=index.names[k]))
@@ -626,8 +759,16 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
                           skip=reported)
         if face is not None:
             k, d = face
+            told.add(k)
             out.events.append(_event(EventKind.MOVED, x, source=source, stamp=stamp,
                                      object_id=index.ids[k], name="box", delta=d))
+            continue
+        pushed = _pushed_out(x, index, p, reported, seen) if stands[j] else None
+        if pushed is not None:
+            k, d = pushed
+            told.add(k)
+            out.events.append(_event(EventKind.MOVED, x, source=source, stamp=stamp,
+                                     object_id=index.ids[k], name="pallet", delta=d))
             continue
         ks = best(x, _along_a_face(x, index, structure, p.structure_margin),
                   p.structure_margin) if thin else best(x, structure, fit=p.structure_fit)
@@ -635,7 +776,9 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             out.explained += 1  # a rack part's own surface (seen a little off, or nudged)
             continue
         inside = [k for k in holds.tolist() if index.present[k]]
-        if inside:
+        if inside and x.r.confidence < p.extra_min_confidence:
+            out.explained += 1  # too faint for a box: a rack surface's edge seen off
+        elif inside:
             out.events.append(_event(EventKind.EXTRA, x, source=source, stamp=stamp,
                                      name="box", parent=index.ids[inside[0]],
                                      center=(x.lo + x.hi) / 2))
@@ -651,6 +794,21 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
                                      grounded=bool(stands[j])))
     out.events = _join(out.events, EventKind.EXTRA, p.same_thing_gap)
     out.events = _join(out.events, EventKind.OBSTACLE, p.same_thing_gap, p.obstacle_max_size)
+    # 3 (continued). emptied from the look inside alone: a box no report is about
+    told |= reported | set(exc_in.values())
+    pos = {i: k for k, i in enumerate(index.ids)}
+    for oid, v in seen.items():
+        k = pos.get(oid)
+        if k is None or k in told or index.names[k] != "box" or not index.present[k] \
+                or index.fill[k] <= 0:
+            continue
+        if seen_emptied(v):
+            c = (index.lo[k] + index.hi[k]) / 2
+            size = index.hi[k] - index.lo[k]
+            out.events.append(_event(EventKind.EMPTIED, None, source=source, stamp=stamp,
+                                     object_id=oid, name="box", center=c, size=size,
+                                     volume=float(np.prod(size)) * v.seen_through_share,
+                                     confidence=v.seen_through_share))
     return out
 
 

@@ -16,9 +16,14 @@ surface read a cell or two low frees only the upper layers of a box that is ther
 interior's bottom layer a target cell counts as occupied only where the model's is too: the
 shelf board under a box that is gone, seen a cell high, would otherwise fill a fifth of a
 box's interior.
+It also counts the box's *sides* (the cells around the interior, at its heights) that the
+model has occupied and the target knows, and of them the ones the target still has occupied
+(``walls_kept``): an emptied box keeps its walls, a box that is gone takes them along, and
+both are seen through inside.
 Association (`association`) asks for a good share seen through, some of it low down, and
-an almost empty interior before it reports an object missing; without a view (no interior
-cell, or no view given) it decides from the change report alone, as before.
+an almost empty interior before it reports an object missing, and a box whose walls stand is
+emptied, not missing; without a view (no interior cell, or no view given) it decides from the
+change report alone, as before.
 
 Both maps are rasterised only over the boxes asked about: a cycle asks about the objects its
 missing cells touch (:func:`view_touched`).
@@ -67,6 +72,10 @@ class ObjectView(BaseModel):
     low_cells: int | None = Field(None, ge=1, description="interior cells in the lower half "
                                   "of its layers (None: not counted, an older sender)")
     seen_through_low: int | None = Field(None, ge=0, description="of them seen through")
+    wall_cells: int | None = Field(None, ge=0, description="cells of the box's sides (the "
+                                   "layer around the interior, at its heights) occupied in "
+                                   "the model and known in the target (None: not counted)")
+    walls_kept: int | None = Field(None, ge=0, description="of them occupied in the target")
 
     @model_validator(mode="after")
     def _counts(self) -> ObjectView:
@@ -86,7 +95,23 @@ class ObjectView(BaseModel):
                              f"<= cells and seen_through_low <= seen_through, got "
                              f"{self.seen_through_low}, {self.low_cells}, {self.cells}, "
                              f"{self.seen_through}")
+        if (self.wall_cells is None) != (self.walls_kept is None):
+            raise ValueError(f"object view {self.id!r}: wall_cells and walls_kept come "
+                             "together")
+        if self.wall_cells is not None and self.walls_kept is not None \
+                and self.walls_kept > self.wall_cells:
+            raise ValueError(f"object view {self.id!r}: walls_kept {self.walls_kept} exceeds "
+                             f"wall_cells {self.wall_cells}")
         return self
+
+    @property
+    def walls_kept_share(self) -> float | None:
+        """Share of the box's sides the model had occupied that the target still finds
+        occupied, of those it knows (None when not counted or none known). An emptied box
+        keeps its walls; a box gone takes them along."""
+        if not self.wall_cells or self.walls_kept is None:
+            return None
+        return self.walls_kept / self.wall_cells
 
     @property
     def seen_through_share(self) -> float:
@@ -165,23 +190,34 @@ def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
                          f"target {res:g} m")
     if shrink < 0:
         raise ValueError(f"shrink must be >= 0 cells, got {shrink}")
-    ranges: list[tuple[str, npt.NDArray[np.int64], npt.NDArray[np.int64]]] = []
+    # (id, interior key range, key range of the interior with the sides around it)
+    K = npt.NDArray[np.int64]
+    ranges: list[tuple[str, K, K, K, K]] = []
     for oid, (blo, bhi) in boxes.items():
         lo, hi = np.asarray(blo, np.float64).reshape(3), np.asarray(bhi, np.float64).reshape(3)
         if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)) and np.all(lo <= hi)):
             raise ValueError(f"box of {oid!r} must be finite with lo <= hi, got {lo}, {hi}")
         kmin, kmax = _interior(lo, hi, res, shrink)
         if np.all(kmin <= kmax):
-            ranges.append((oid, kmin, kmax))
+            b0, b1 = box_keys(lo, hi, res)
+            # the sides: the whole box's columns around the interior, at its heights
+            ranges.append((oid, kmin, kmax, np.array([min(b0[0], kmin[0]), min(b0[1], kmin[1]),
+                                                      kmin[2]]),
+                           np.array([max(b1[0], kmax[0]), max(b1[1], kmax[1]), kmax[2]])))
     if not ranges:
         return []
     pick_m, pick_t = _Picker(model), _Picker(target)
     mthr, tthr = state_threshold(model, p), state_threshold(target, p)
     out = []
-    for oid, kmin, kmax in ranges:
-        dims = kmax - kmin + 1
-        ms = rasterize_states(pick_m(kmin, kmax), mthr, kmin, dims)
-        ts = rasterize_states(pick_t(kmin, kmax), tthr, kmin, dims)
+    for oid, kmin, kmax, k0, k1 in ranges:
+        dims, full, o = kmax - kmin + 1, k1 - k0 + 1, kmin - k0
+        msf = rasterize_states(pick_m(k0, k1), mthr, k0, full)
+        tsf = rasterize_states(pick_t(k0, k1), tthr, k0, full)
+        inner = (slice(int(o[0]), int(o[0] + dims[0])), slice(int(o[1]), int(o[1] + dims[1])))
+        sides = np.ones(tuple(int(d) for d in full), bool)
+        sides[inner] = False
+        walls = sides & (msf == OCCUPIED) & (tsf != 0)
+        ms, ts = msf[inner], tsf[inner]
         known = int(np.count_nonzero(ts))
         occ_t = ts == OCCUPIED
         # the bottom layer counts only where the model had it occupied too: a support
@@ -194,7 +230,9 @@ def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
         out.append(ObjectView(id=oid, cells=int(np.prod(dims)), known=known, occupied=occ,
                               seen_through=int(np.count_nonzero(seen)),
                               low_cells=int(low.size),
-                              seen_through_low=int(np.count_nonzero(low))))
+                              seen_through_low=int(np.count_nonzero(low)),
+                              wall_cells=int(np.count_nonzero(walls)),
+                              walls_kept=int(np.count_nonzero(walls & (tsf == OCCUPIED)))))
     return out
 
 

@@ -111,6 +111,10 @@ def test_extra_box_in_a_rack_and_obstacle_in_the_aisle() -> None:
         pytest.fail("no free place in the rack")
     ev = run([rep("exceeding", lo, hi)])
     assert [(e.kind, e.parent) for e in ev] == [(EventKind.EXTRA, "rack-1")]
+    # the same place reported faintly (cells hit a few times, as the edge of a rack
+    # surface seen a cell off: seeds 8, 21 and 22 wrote such slivers as new boxes) is none
+    faint = rep("exceeding", lo, hi).model_copy(update={"confidence": 0.3})
+    assert run([faint]) == []
     alo, ahi = box("aisle-south")
     c = (alo + ahi) / 2
     c[2] = 0.0  # on the floor

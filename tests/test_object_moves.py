@@ -1,7 +1,8 @@
 """Moves read from partial evidence (association rules 4 and 6) and a new thing seen more
 fully while it is confirmed. Failure modes of the held-out situation seeds (docs/quality.md):
 the new place seen as two clusters, only one face of it seen, a box slid towards the aisle
-seen by its new front alone, a trolley first glimpsed as a sliver of one side."""
+seen by its new front alone, a trolley first glimpsed as a sliver of one side, a pallet
+pushed seen by the part that now sticks out."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import pytest
 from octodiff.common.association import AssociationParams, WorldIndex, associate
 from octodiff.common.change_report import ChangeKind, ChangeReport
 from octodiff.common.confirmation import ConfirmationParams, Confirmer
+from octodiff.common.object_views import ObjectView
 from octodiff.common.worldmodel import WorldModel
 from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
 from octodiff.sim_feeds.world_model import sample_world_model
@@ -189,8 +191,6 @@ def test_what_rests_on_a_cluster_on_the_floor_is_an_obstacle_what_hangs_waits() 
 
 
 def test_a_move_needs_its_old_place_seen_through_and_told_the_same_way() -> None:
-    from octodiff.common.object_views import ObjectView
-
     oid = "rack-1/L1/box-01"
     lo, hi = box(oid)
     strip = rep("missing", lo, [hi[0], lo[1] + 0.2, hi[2]])
@@ -260,3 +260,51 @@ def test_a_box_moves_along_its_lane() -> None:
     side = rep("exceeding", [hi[0] + 0.1, lo[1], lo[2]], [hi[0] + 0.14, hi[1], hi[2]])
     ev = associate([side], WorldIndex.of(wm.graph), source="r1", stamp=2.0).events
     assert all(e.kind is not EventKind.MOVED for e in ev)
+
+
+def _pallet_view(oid: str, through: float) -> dict[str, ObjectView]:
+    return {oid: ObjectView(id=oid, cells=1000, known=600, occupied=5,
+                            seen_through=int(through * 1000))}
+
+
+def test_a_pallet_pushed_is_seen_moved_by_the_part_that_sticks_out() -> None:
+    # seed 21: a pallet pushed 54 cm along the floor; the strip it uncovered was hidden,
+    # only what now reaches past its old end was reported: it was written as an obstacle
+    oid = "pallet-1"
+    lo, hi = box(oid)
+    out = rep("exceeding", [hi[0] + 0.03, lo[1] + 0.02, 0.0], [hi[0] + 0.5, hi[1] - 0.03,
+                                                              hi[2] - 0.04])
+
+    def said(views: dict[str, ObjectView] | None, *reports: ChangeReport
+             ) -> list[tuple[EventKind, str | None]]:
+        ev = associate(list(reports) or [out], IDX, source="r1", stamp=1.0,
+                       views=views).events
+        return [(e.kind, e.object_id) for e in ev]
+
+    ev = associate([out], IDX, source="r1", stamp=1.0, views=_pallet_view(oid, 0.2)).events
+    assert [(e.kind, e.object_id) for e in ev] == [(EventKind.MOVED, oid)]
+    assert ev[0].delta is not None
+    np.testing.assert_allclose(ev[0].delta, [0.5, 0.0, 0.0], atol=1e-9)
+    # the pallet's view must see through some of it: one that still stands where it was
+    # with something put against its end is not moved, nor one nobody looked into
+    assert said(_pallet_view(oid, 0.0)) == [(EventKind.OBSTACLE, None)]
+    assert said(None) == [(EventKind.OBSTACLE, None)]
+    # narrower than the pallet (a thing beside it), or reaching further than its length
+    narrow = rep("exceeding", [hi[0] + 0.03, lo[1] + 0.3, 0.0], [hi[0] + 0.5, hi[1] - 0.03,
+                                                                hi[2]])
+    assert said(_pallet_view(oid, 0.2), narrow) == [(EventKind.OBSTACLE, None)]
+    far = rep("exceeding", [hi[0] + 0.03, lo[1], 0.0], [hi[0] + 1.4, hi[1], hi[2]])
+    assert said(_pallet_view(oid, 0.2), far) == [(EventKind.OBSTACLE, None)]
+
+
+def test_a_pallet_is_not_pushed_through_its_neighbour() -> None:
+    lo, hi = box("pallet-3")  # pallet-4 stands 28 cm beyond its +x end
+    out = rep("exceeding", [hi[0] + 0.03, lo[1], 0.0], [hi[0] + 0.5, hi[1], hi[2]])
+    views = _pallet_view("pallet-3", 0.2)
+    ev = associate([out], IDX, source="r1", stamp=1.0, views=views).events
+    assert all(e.kind is not EventKind.MOVED for e in ev)
+    # towards the free side it is
+    back = rep("exceeding", [lo[0] - 0.5, lo[1], 0.0], [lo[0] - 0.03, hi[1], hi[2]])
+    ev = associate([back], IDX, source="r1", stamp=1.0, views=views).events
+    assert [(e.kind, e.object_id) for e in ev] == [(EventKind.MOVED, "pallet-3")]
+    assert ev[0].delta is not None and ev[0].delta[0] == pytest.approx(-0.5)

@@ -84,7 +84,8 @@ def test_a_gone_box_is_seen_through_low_down_a_top_read_low_is_not() -> None:
                    views={oid: low_top.model_copy(update={"id": oid})}).events
     assert [e.kind.value for e in ev] == ["emptied"]
     # a view from an older sender (no lower-half counts) is judged as before
-    old = low_top.model_copy(update={"low_cells": None, "seen_through_low": None})
+    old = low_top.model_copy(update={"low_cells": None, "seen_through_low": None,
+                                     "wall_cells": None, "walls_kept": None})
     assert old.seen_through_low_share is None and kinds(old) == ["missing"]
 
 
