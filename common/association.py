@@ -15,10 +15,11 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    (``back_coverage``), is that object ``RETURNED``.
 3. **Content**: a report fitting a box whose footprint it stays inside (``content_margin``
    from the box's sides) is the box's content: missing -> ``EMPTIED`` (explained if the box
-   is known empty), exceeding into an empty box -> ``FILLED``. A box that holds something
+   is known empty; left to rule 5 when the box's view shows its walls gone too: that is
+   the box taken away), exceeding into an empty box -> ``FILLED``. A box that holds something
    and that no report of the cycle is about is ``EMPTIED`` too when the look inside it
    alone says so: most of its interior seen through (``emptied_seen_through``), nothing
-   occupied there, its walls still standing (``walls_kept``). The model map may have seen
+   occupied there, its walls known to stand (``walls_kept``). The model map may have seen
    only a few cells of a low box's content (a grazing view over its front), too few for the
    clusterer to keep a report; the interior the robot now sees through is the evidence.
 4. **Moved**: a missing report fitting solid O, and an exceeding report of similar volume
@@ -40,13 +41,14 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
 5. **Missing**: a missing report fitting solid O with no partner is O ``MISSING``, unless O
    moved in this cycle (then it is more of O's old place), or O is a box whose view shows
    its walls still standing (``walls_kept``: what went is its content, seen a cell wider
-   than the box's inside; it is ``EMPTIED`` when rule 3's view agrees), or the target map,
-   looking inside O (an :class:`~octodiff.common.object_views.ObjectView`), does not see
-   through it (``seen_through``, and ``seen_through_low`` of its lower half) or still finds
-   it occupied (``empty_ratio``): a sheet of free cells on a face seen at a grazing angle, or
-   the top layers of a box seen through above its content, is no missing object. The same
-   view must show a box's content seen through before it is ``EMPTIED`` (rule 3; not low
-   down: the box's walls still hide the lower part of its inside).
+   than the box's inside; it is ``EMPTIED`` when rule 3's view agrees, and explained when
+   the model already knows it empty: the robot's model map still holds the content), or
+   the target map, looking inside O (an :class:`~octodiff.common.object_views.ObjectView`),
+   does not see through it (``seen_through``, and ``seen_through_low`` of its lower half) or
+   still finds it occupied (``empty_ratio``): a sheet of free cells on a face seen at a
+   grazing angle, or the top layers of a box seen through above its content, is no missing
+   object. The same view must show a box's content seen through before it is ``EMPTIED``
+   (rule 3; not low down: the box's walls still hide the lower part of its inside).
 6. **New**: an exceeding report no object explains is, first, a box **moved** when it is a
    slab no thicker than ``face_thickness`` spanning a present box's width (``face_width``)
    and height, parallel to one of its faces, ``face_min_shift`` to ``move_radius`` off, in
@@ -58,22 +60,22 @@ Rules, in order, for one cycle of one robot (:func:`associate`):
    along the floor by less than its length may show only the part that now sticks out: a
    standing report that starts at one of a present pallet's faces, spans its width and
    most of its height, and reaches ``face_min_shift`` to ``move_radius`` past it is that
-   pallet moved by that much, when the pallet's own view sees through some of it
-   (``move_seen_through``: the strip it uncovered) and the way is clear.
+   pallet moved by that much, when the pallet's own view sees through the strip it
+   uncovered (``push_seen_share`` of it) and the way is clear.
    Otherwise (nor a rack part: a slab no thicker than ``structure_margin`` that close to one
    of a part's faces across its thin axis is that part's surface seen off, and so is a report
    ``structure_fit`` inside one) it is, inside a rack's box, an ``EXTRA`` box in that rack
-   (at ``extra_min_confidence`` or more: the edge of a rack surface seen a cell off is a
-   faint report); elsewhere, reaching down to within ``floor_gap`` of the floor or resting on
-   another exceeding report, an ``OBSTACLE`` candidate (the confirmer turns a candidate that
-   moves into a ``PERSON``); one that hangs in the air is a candidate not ``grounded``, which
-   the confirmer follows but does not write until it is seen standing (a surface seen between
-   two racks never is; the top of a trolley whose lower part was hidden is, once the robot
-   sees it whole); outside racks, within ``same_thing_gap`` of a known obstacle, it is more
-   of that obstacle (one trolley seen as two clusters). A cycle's extra boxes in one rack
-   within ``same_thing_gap`` of each other are one box, and its obstacles within
-   ``same_thing_gap`` one obstacle while together no wider than ``obstacle_max_size`` (one
-   thing seen in parts; a walker's trail is longer).
+   (written once a report of it is confident enough: the confirmer's
+   ``extra_min_confidence``); elsewhere, reaching down to within ``floor_gap`` of the
+   floor or resting on another exceeding report, an ``OBSTACLE`` candidate (the confirmer
+   turns a candidate that moves into a ``PERSON``); one that hangs in the air is a
+   candidate not ``grounded``, which the confirmer follows but does not write until it is
+   seen standing (a surface seen between two racks never is; the top of a trolley whose
+   lower part was hidden is, once the robot sees it whole); outside racks, within
+   ``same_thing_gap`` of a known obstacle, it is more of that obstacle (one trolley seen as
+   two clusters). A cycle's extra boxes in one rack within ``same_thing_gap`` of each other
+   are one box, and its obstacles within ``same_thing_gap`` one obstacle while together no
+   wider than ``obstacle_max_size`` (one thing seen in parts; a walker's trail is longer).
    A new thing's event is centred on its report's box, not on its cells' centroid (which
    leans to the faces seen): the World Model writes a node of that box there, and the
    confirmer's still window compares those boxes.
@@ -163,6 +165,12 @@ class AssociationParams(BaseModel):
     face_width: float = Field(0.08, gt=0.0, description="how far each end of a face slab may "
                               "lie from the box's sides: a cell of blur beyond an edge that "
                               "sits anywhere in its cell, up to two 4 cm cells, m")
+    push_seen_share: float = Field(0.25, ge=0.0, le=1.0, description="a pallet seen pushed "
+                                   "by the part that sticks out (rule 6) must have at least "
+                                   "this share of the strip the push uncovered (push / "
+                                   "length) seen through inside it: seed 21's 54 cm push of a "
+                                   "1.2 m pallet saw 0.09-0.34 of its inside through, the "
+                                   "pallet before the push 0.004")
     face_thickness: float = Field(0.16, gt=0.0, description="thickest slab read as a box's "
                                   "face (the surface and the cells just behind it), m")
     seen_through: float = Field(0.22, ge=0.0, le=1.0, description="share of an object's "
@@ -179,12 +187,6 @@ class AssociationParams(BaseModel):
                                      "0.05-0.36, a face seen off by a cell 0.00")
     empty_ratio: float = Field(0.15, ge=0.0, le=1.0, description="largest occupied share of "
                                "the known interior of an object reported missing")
-    extra_min_confidence: float = Field(0.35, ge=0.0, le=1.0, description="a new box in a "
-                                        "rack needs a report at least this confident (its "
-                                        "cells' occupancy): on 28 draws of the situations "
-                                        "the new boxes confirmed 0.39-0.71, the slivers of "
-                                        "rack surfaces seen a cell off written as new boxes "
-                                        "0.24-0.31 (and one 0.50)")
     content_seen_through: float = Field(0.30, ge=0.0, le=1.0, description="share of a "
                                         "box's interior the target must see through before "
                                         "a report on its content makes it emptied: on 28 "
@@ -224,7 +226,6 @@ class WorldIndex:
     lo: FloatArray
     hi: FloatArray
     rack: list[str | None]  # the rack each object belongs to
-    parent: list[str | None]  # each object's parent node (a box's level)
     fill: FloatArray  # box fill (1 when not a box / unknown)
     #: world direction (unit, horizontal) of the lane a box slides in: its level's
     #: ``lanes`` axis; zero where the model says none
@@ -256,7 +257,7 @@ class WorldIndex:
                 if parent not in lanes:  # once per level, not once per box
                     lanes[parent] = _lane_of(graph, parent)
                 lane[k] = lanes[parent]
-        return cls(ids, names, present, lo, hi, racks, parents, fill, lane)
+        return cls(ids, names, present, lo, hi, racks, fill, lane)
 
     def patched(self, old: SceneGraph, new: SceneGraph, changed: Iterable[SceneNode]
                 ) -> WorldIndex | None:
@@ -280,17 +281,11 @@ class WorldIndex:
             f = n.properties.get("fill")
             fill[k] = float(f) if isinstance(f, int | float) and not isinstance(f, bool) else 1.0
         return WorldIndex(list(self.ids), list(self.names), present, self.lo, self.hi,
-                          list(self.rack), list(self.parent), fill, self.lane)
+                          list(self.rack), fill, self.lane)
 
     def solid_boxes(self) -> dict[str, tuple[FloatArray, FloatArray]]:
         """World boxes of the present solids (what can go missing), by id."""
         return {self.ids[k]: (self.lo[k], self.hi[k]) for k in self.select(SOLID_NAMES)}
-
-    def content_boxes(self) -> dict[str, tuple[FloatArray, FloatArray]]:
-        """World boxes of the present boxes that hold something (fill > 0): what can be
-        found emptied from a look inside alone (association rule 3), by id."""
-        return {self.ids[k]: (self.lo[k], self.hi[k]) for k in self.select(("box",))
-                if self.fill[k] > 0}
 
     def select(self, names: Sequence[str], present: bool | None = True) -> npt.NDArray[np.intp]:
         key = (tuple(names), present)
@@ -425,15 +420,15 @@ def _pushed_out(x: _Report, index: WorldIndex, p: AssociationParams, skip: set[i
     ``face_width``) and most of its height, and reaches ``face_min_shift`` to the smaller of
     ``move_radius`` and the pallet's length past it. A push shorter than the pallet leaves it
     over most of its old place; the strip it uncovered can be too thin, or hidden, to
-    report. The pallet's own view must see through some of it (``move_seen_through``: the
-    uncovered strip), and no other present solid may lie in the way. Returns (pallet,
+    report. The pallet's own view must see through a share of the strip it uncovered
+    (``push_seen_share``), and no other present solid may lie in the way. Returns (pallet,
     delta: how far the report reaches past the face)."""
     pallets = index.select(("pallet",))
     if pallets.size == 0:
         return None
     w = p.face_width
     ext = x.hi - x.lo
-    best: tuple[int, FloatArray] | None = None
+    best: tuple[int, FloatArray, float] | None = None  # pallet, delta, |shift|
     solids = index.select(SOLID_NAMES)
     for k in pallets.tolist():
         v = seen.get(index.ids[k])
@@ -456,6 +451,10 @@ def _pushed_out(x: _Report, index: WorldIndex, p: AssociationParams, skip: set[i
             reach = min(p.move_radius.get("pallet", 1.2), float(hi[a] - lo[a]))
             if not p.face_min_shift <= abs(d) <= reach:
                 continue
+            # the strip it uncovered must show: a new pallet set down against an unchanged
+            # one's end reads the same, but its neighbour's inside is not seen through
+            if v.seen_through_share < p.push_seen_share * abs(d) / float(hi[a] - lo[a]):
+                continue
             # the way must be clear: no other present solid where it went
             slo, shi = lo.copy(), hi.copy()
             slo[a], shi[a] = lo[a] + min(d, 0.0), hi[a] + max(d, 0.0)
@@ -465,9 +464,9 @@ def _pushed_out(x: _Report, index: WorldIndex, p: AssociationParams, skip: set[i
                 continue
             delta = np.zeros(3)
             delta[a] = d
-            if best is None or abs(d) < abs(float(best[1][a])):
-                best = (k, delta)
-    return best
+            if best is None or abs(d) < best[2]:
+                best = (k, delta, abs(d))
+    return None if best is None else (best[0], best[1])
 
 
 def _lane_of(graph: SceneGraph, level: str) -> FloatArray:
@@ -533,19 +532,22 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             out.not_seen_through += 1
         return ok
 
-    def walls_stand(k: int) -> bool:
+    def walls(k: int) -> bool | None:
         """Does the view of box k show its walls still there (an emptied box, not a box
-        gone)? False without a view or with no wall cell known."""
+        gone)? None without a view or with no wall cell known (an older sender, or sides
+        the model map never saw)."""
         v = seen.get(index.ids[k])
         kept = None if v is None else v.walls_kept_share
-        return kept is not None and kept >= p.walls_kept
+        return None if kept is None else kept >= p.walls_kept
 
-    def seen_emptied(v: ObjectView) -> bool:
-        """Does the view alone show a box emptied: clearly seen through (more than an
-        unchanged box seen over its content ever is), nothing inside, walls not gone?"""
-        kept = v.walls_kept_share
-        return v.seen_through_share >= p.emptied_seen_through \
-            and v.occupied_share <= p.empty_ratio and (kept is None or kept >= p.walls_kept)
+    def seen_emptied(k: int) -> bool:
+        """Does the view alone show box k emptied: clearly seen through (more than an
+        unchanged box seen over its content ever is), nothing inside, and its walls known
+        to stand (without them a box taken away looks the same)?"""
+        v = seen.get(index.ids[k])
+        return v is not None and walls(k) is True \
+            and v.seen_through_share >= p.emptied_seen_through \
+            and v.occupied_share <= p.empty_ratio
 
     reps = [_Report(r, np.asarray(r.bbox_min, float), np.asarray(r.bbox_max, float),
                     np.asarray(r.center, float)) for r in reports]
@@ -616,7 +618,8 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
                 continue
         if k is None:
             continue
-        if index.names[k] == "box" and inside_sides(x, k):
+        if index.names[k] == "box" and inside_sides(x, k) and walls(k) is not False:
+            # (a box whose walls went too is gone, not emptied: rule 5 says so)
             told.add(k)
             if index.fill[k] <= 0:  # the content of a box known to be empty: in the model
                 out.explained += 1
@@ -728,10 +731,14 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             continue
         if k in moved:
             out.explained += 1
-        elif index.names[k] == "box" and index.fill[k] > 0 and walls_stand(k):
+        elif index.names[k] == "box" and walls(k):
             # its walls stand: not gone; emptied if clearly seen so (a report over the rim:
-            # the content's top seen a cell wide), else a box seen over its content
-            if seen_emptied(seen[index.ids[k]]):
+            # the content's top seen a cell wide), else a box seen over its content; one
+            # the model knows to be empty is its own emptied inside, seen again (the
+            # robot's model map still has the content)
+            if index.fill[k] <= 0:
+                out.explained += 1
+            elif seen_emptied(k):
                 out.events.append(_event(EventKind.EMPTIED, x, source=source, stamp=stamp,
                                          object_id=index.ids[k], name="box"))
             else:
@@ -776,9 +783,7 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
             out.explained += 1  # a rack part's own surface (seen a little off, or nudged)
             continue
         inside = [k for k in holds.tolist() if index.present[k]]
-        if inside and x.r.confidence < p.extra_min_confidence:
-            out.explained += 1  # too faint for a box: a rack surface's edge seen off
-        elif inside:
+        if inside:
             out.events.append(_event(EventKind.EXTRA, x, source=source, stamp=stamp,
                                      name="box", parent=index.ids[inside[0]],
                                      center=(x.lo + x.hi) / 2))
@@ -802,7 +807,7 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
         if k is None or k in told or index.names[k] != "box" or not index.present[k] \
                 or index.fill[k] <= 0:
             continue
-        if seen_emptied(v):
+        if seen_emptied(k):
             c = (index.lo[k] + index.hi[k]) / 2
             size = index.hi[k] - index.lo[k]
             out.events.append(_event(EventKind.EMPTIED, None, source=source, stamp=stamp,

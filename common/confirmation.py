@@ -45,6 +45,9 @@ and never becomes an obstacle; a new thing is confirmed only while it stays with
 ``still_radius`` of where its still window started: a thing seen more fully (its box grows
 over where it was) moves the window there and keeps its observations (the glimpses were of
 it), one that slides off its earlier box waits.
+A new box is written only once one of its reports is confident (``extra_min_confidence``):
+the edge of a rack surface seen a cell off leaves faint reports that can grow for a while;
+a real box's faint first glimpses count as its observations all the same.
 Tracks without support for ``expire_seconds`` are forgotten: a transient that never met the
 rules leaves no trace in the model.
 
@@ -100,6 +103,14 @@ class ConfirmationParams(BaseModel):
         "since contradicts it (an object seen in one glimpse and never again is confirmed "
         "after min_seconds); evidence that shrinks never counts, and a new thing's must grow "
         "or be certain")
+    extra_min_confidence: float = Field(0.35, ge=0.0, le=1.0, description="a new box is "
+                                        "written only once one of its reports is at least "
+                                        "this confident (its cells' occupancy); fainter "
+                                        "glimpses still count as observations of it. On 28 "
+                                        "draws of the situations the new boxes written "
+                                        "reached 0.39-0.71, the slivers of rack surfaces "
+                                        "seen a cell off written as new boxes 0.24-0.31 "
+                                        "(and one 0.50)")
     certain: float = Field(0.65, ge=0.0, le=1.0, description="a report this confident counts "
                            "as an observation even when it repeats the last one (cells at "
                            "the sensor model's clamping give ~0.72)")
@@ -308,6 +319,8 @@ class Confirmer:
             return self._event(t, EventKind.PERSON)
         if t.kind in _SPATIAL and t.drift > p.still_radius:
             return None  # not still, not (yet) clearly moving: wait
+        if t.kind is EventKind.EXTRA and t.confidence < p.extra_min_confidence:
+            return None  # faint so far: a rack surface's edge seen a cell off, or not yet
         if (t.observations < p.min_observations or t.last_seen - t.first_seen < p.min_seconds
                 or len(t.supporters) <= len(t.withdrawn)):
             return None

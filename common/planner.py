@@ -45,6 +45,10 @@ __all__ = ["CycleOutcome", "Planner", "WorldModelParams", "notifications_for"]
 FloatArray = npt.NDArray[np.float64]
 
 
+_ASSOCIATION = AssociationParams()
+_CONFIRMATION = ConfirmationParams()
+
+
 class WorldModelParams(BaseModel):
     """Live thresholds of association and confirmation."""
 
@@ -69,6 +73,13 @@ class WorldModelParams(BaseModel):
     seen_through: float = Field(0.22, ge=0.0, le=1.0)
     seen_through_low: float = Field(0.02, ge=0.0, le=1.0)
     empty_ratio: float = Field(0.15, ge=0.0, le=1.0)
+    #: an emptied box: a report on its content / the look inside alone, its walls standing
+    #: (defaults and what they were set from: ``AssociationParams``)
+    content_seen_through: float = Field(_ASSOCIATION.content_seen_through, ge=0.0, le=1.0)
+    emptied_seen_through: float = Field(_ASSOCIATION.emptied_seen_through, ge=0.0, le=1.0)
+    walls_kept: float = Field(_ASSOCIATION.walls_kept, ge=0.0, le=1.0)
+    #: a new box in a rack is written once a report of it is at least this confident
+    extra_min_confidence: float = Field(_CONFIRMATION.extra_min_confidence, ge=0.0, le=1.0)
 
     #: a rack's registered shift that is a move (against the model map and its row), m
     shift_min: float = Field(0.021, gt=0.0)
@@ -81,14 +92,17 @@ class WorldModelParams(BaseModel):
         return AssociationParams(margin=self.margin, fit=self.fit,
                                  seen_through=self.seen_through, empty_ratio=self.empty_ratio,
                                  seen_through_low=self.seen_through_low,
-                                 shift_min=self.shift_min, same_thing_gap=self.same_thing_gap)
+                                 shift_min=self.shift_min, same_thing_gap=self.same_thing_gap,
+                                 content_seen_through=self.content_seen_through,
+                                 emptied_seen_through=self.emptied_seen_through,
+                                 walls_kept=self.walls_kept)
 
     def confirmation(self) -> ConfirmationParams:
         return ConfirmationParams(
             min_observations=self.min_observations, min_seconds=self.min_seconds,
             expire_seconds=self.expire_seconds, person_motion=self.person_motion,
             still_radius=self.still_radius, agree_tolerance=self.agree_tolerance,
-            same_thing_gap=self.same_thing_gap)
+            same_thing_gap=self.same_thing_gap, extra_min_confidence=self.extra_min_confidence)
 
 
 def _in_footprint(graph: SceneGraph, node_id: str, xy: tuple[float, float]) -> bool:

@@ -111,10 +111,23 @@ def test_extra_box_in_a_rack_and_obstacle_in_the_aisle() -> None:
         pytest.fail("no free place in the rack")
     ev = run([rep("exceeding", lo, hi)])
     assert [(e.kind, e.parent) for e in ev] == [(EventKind.EXTRA, "rack-1")]
-    # the same place reported faintly (cells hit a few times, as the edge of a rack
-    # surface seen a cell off: seeds 8, 21 and 22 wrote such slivers as new boxes) is none
-    faint = rep("exceeding", lo, hi).model_copy(update={"confidence": 0.3})
-    assert run([faint]) == []
+    # a place reported only faintly (cells hit a few times, as the edge of a rack surface
+    # seen a cell off: seeds 8, 21 and 22 wrote such slivers as new boxes) is never
+    # written, even growing; a new box whose first glimpses were faint is written once a
+    # report of it is confident, its faint glimpses counted (seed 7: 0.32, 0.34, then 0.59)
+    def written(confidences: list[float]) -> list[tuple[EventKind, str | None]]:
+        planner = Planner(WorldModel(G.copy()), WorldModelParams())
+        out = []
+        for i, conf in enumerate(confidences):
+            grow = 0.002 * i  # seen a little more fully each cycle
+            r = rep("exceeding", lo - grow, hi + grow).model_copy(
+                update={"confidence": conf})
+            got = planner.cycle("r1", 1.5 * i, [r], now=1.5 * i).updates
+            out += [(u.event.kind, u.event.parent) for u in got if u.event]
+        return out
+
+    assert written([0.3] * 8) == []
+    assert written([0.32, 0.34, 0.59, 0.59]) == [(EventKind.EXTRA, "rack-1")]
     alo, ahi = box("aisle-south")
     c = (alo + ahi) / 2
     c[2] = 0.0  # on the floor

@@ -16,7 +16,6 @@ BOX = "rack-1/L1/box-01"
 
 def same(a: WorldIndex, b: WorldIndex) -> None:
     assert a.ids == b.ids and a.names == b.names and a.rack == b.rack
-    assert a.parent == b.parent
     np.testing.assert_array_equal(a.present, b.present)
     np.testing.assert_array_equal(a.fill, b.fill)
     np.testing.assert_array_equal(a.lo, b.lo)

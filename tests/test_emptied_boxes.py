@@ -190,3 +190,48 @@ def test_an_emptied_box_seen_a_few_seconds_is_written_emptied(
     for i in range(6):
         assert p2.cycle("r1", 1.5 * i, [], now=1.5 * i,
                         views=list(_on(views["gone"]).values())).updates == []
+
+
+def _inner() -> ChangeReport:
+    """A missing report inside the box's sides: its content."""
+    b = G.world_box(BOX)
+    assert b is not None
+    return _over_the_rim().model_copy(update={"bbox_min": tuple(b[0] + 0.06),
+                                              "bbox_max": tuple(b[1] - 0.06)})
+
+
+def test_a_report_on_a_box_whose_walls_went_is_the_box_gone(
+        views: dict[str, ObjectView]) -> None:
+    # a report inside the sides is the content only while the walls stand
+    assert _said([_inner()], _on(views["emptied"])) == [("emptied", BOX)]
+    assert _said([_inner()], _on(views["gone"])) == [("missing", BOX)]
+    # a report on the content and a view that sees the box emptied: one event, not two
+    clear = views["emptied"].model_copy(update={"seen_through": int(0.6 * views["emptied"]
+                                                                    .cells)})
+    assert _said([_inner()], _on(clear)) == [("emptied", BOX)]
+
+
+def test_without_wall_counts_the_view_alone_says_nothing(
+        views: dict[str, ObjectView]) -> None:
+    # a box taken away looks like an emptied one from inside; only its walls tell them
+    # apart, so a view without them (an older sender, sides the model never saw) is no
+    # evidence on its own
+    for walls in ((None, None), (0, 0)):
+        v = views["emptied"].model_copy(update={"wall_cells": walls[0],
+                                                "walls_kept": walls[1]})
+        assert v.walls_kept_share is None
+        assert _said([], _on(v)) == []
+
+
+def test_an_emptied_box_stays_emptied(views: dict[str, ObjectView]) -> None:
+    # the robot's model map still has the content: the report over the rim comes back
+    # every cycle after the box was written emptied, and must not make it missing
+    wm = WorldModel(sample_world_model())
+    planner = Planner(wm, WorldModelParams())
+    written = []
+    for i in range(12):
+        out = planner.cycle("r1", 1.5 * i, [_over_the_rim()], now=1.5 * i,
+                            views=list(_on(views["emptied"]).values()))
+        written += [(u.event.kind, u.event.object_id) for u in out.updates if u.event]
+    assert written == [(EventKind.EMPTIED, BOX)]
+    assert wm.graph[BOX].properties.get("fill") == 0.0 and wm.graph[BOX].state == "present"

@@ -289,6 +289,11 @@ def test_a_pallet_pushed_is_seen_moved_by_the_part_that_sticks_out() -> None:
     # with something put against its end is not moved, nor one nobody looked into
     assert said(_pallet_view(oid, 0.0)) == [(EventKind.OBSTACLE, None)]
     assert said(None) == [(EventKind.OBSTACLE, None)]
+    # and it must see through a share of the strip a push that far uncovered: a new
+    # pallet set against an unchanged one's end, seen a little into (a few cells of noise)
+    uncovered = 0.5 / float(hi[0] - lo[0])
+    assert 0.25 * uncovered > 0.06 > 0.03  # above move_seen_through, below the strip's
+    assert said(_pallet_view(oid, 0.06)) == [(EventKind.OBSTACLE, None)]
     # narrower than the pallet (a thing beside it), or reaching further than its length
     narrow = rep("exceeding", [hi[0] + 0.03, lo[1] + 0.3, 0.0], [hi[0] + 0.5, hi[1] - 0.03,
                                                                 hi[2]])
