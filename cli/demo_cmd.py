@@ -46,6 +46,12 @@ def _free_port() -> int:
 #: over DWELL_WALL_S of wall time: several comparison cycles, as confirmation needs
 DWELL_FRAMES = 12
 DWELL_WALL_S = 3.0
+#: during the dwell, every this many frames wait (up to DWELL_CYCLE_WAIT_S) for a
+#: comparison that includes them: on a slow first run (nothing compiled or cached yet) the
+#: comparator would otherwise see the whole dwell in one or two cycles, too few to confirm
+#: the box seen last
+DWELL_CYCLE_FRAMES = 3
+DWELL_CYCLE_WAIT_S = 10.0
 
 
 #: one sweep sees each box in only a few comparison cycles (the planner's default asks for
@@ -153,6 +159,7 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
     final: dict[str, Any] = {}
     done = threading.Event()
     lock = threading.Lock()
+    compared = threading.Condition(lock)  # notified with each comparison (final["scans"])
     shown: set[tuple[str, tuple[float, ...]]] = set()
 
     def on_changes(sample: zenoh.Sample) -> None:
@@ -160,8 +167,10 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
             msg = decode(sample.payload.to_bytes(), ChangeReports)
         except Exception:
             return
-        with lock:
+        with compared:
             final["msg"] = msg
+            final["scans"] = max(final.get("scans", 0), msg.scans)
+            compared.notify_all()
         for c in msg.changes:
             tag = (c.kind.value, tuple(round(v, 1) for v in c.center))
             if tag not in shown:
@@ -214,6 +223,10 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
                         encoding=enc)
             n += 1
             time.sleep(DWELL_WALL_S / DWELL_FRAMES)
+            if i % DWELL_CYCLE_FRAMES == 0:
+                with compared:
+                    compared.wait_for(lambda: final.get("scans", 0) >= n,
+                                      DWELL_CYCLE_WAIT_S)
         say(f"[bold]replayed[/] {n} target frames; waiting for the last comparison")
         if not done.wait(timeout):
             raise TimeoutError(f"no changes covering all {frames + DWELL_FRAMES} frames "
