@@ -225,7 +225,7 @@ def run_demo(out: Path, *, frames: int = 40, resolution: float = 0.04, seed: int
             time.sleep(DWELL_WALL_S / DWELL_FRAMES)
             if i % DWELL_CYCLE_FRAMES == 0:
                 with compared:
-                    compared.wait_for(lambda: final.get("scans", 0) >= n,
+                    compared.wait_for(lambda sent=n: final.get("scans", 0) >= sent,
                                       DWELL_CYCLE_WAIT_S)
         say(f"[bold]replayed[/] {n} target frames; waiting for the last comparison")
         if not done.wait(timeout):
