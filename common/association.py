@@ -233,6 +233,8 @@ class WorldIndex:
     # select() answers, kept: every cycle asks the same few (read-only arrays)
     _selected: dict[tuple[tuple[str, ...], bool | None], npt.NDArray[np.intp]] = field(
         default_factory=dict, init=False, repr=False, compare=False)
+    _positions: dict[str, int] | None = field(default=None, init=False, repr=False,
+                                              compare=False)
 
     @classmethod
     def of(cls, graph: SceneGraph) -> WorldIndex:
@@ -244,7 +246,6 @@ class WorldIndex:
         racks: list[str | None] = []
         fill = np.ones(len(ids))
         lane = np.zeros((len(ids), 3))
-        parents = [graph[i].parent for i in ids]
         lanes: dict[str, FloatArray] = {}
         for k, i in enumerate(ids):
             chain = [i, *graph.ancestors(i)]
@@ -252,7 +253,7 @@ class WorldIndex:
             f = graph[i].properties.get("fill")
             if isinstance(f, int | float) and not isinstance(f, bool):
                 fill[k] = float(f)
-            parent = parents[k]
+            parent = graph[i].parent
             if names[k] == "box" and parent is not None and parent in graph:
                 if parent not in lanes:  # once per level, not once per box
                     lanes[parent] = _lane_of(graph, parent)
@@ -266,7 +267,6 @@ class WorldIndex:
         volume, so only its state and fill can differ: most updates (a box missing, back,
         emptied). Building the index takes ~10 ms, this ~0.1 ms. ``None`` when that does
         not hold (a move, a new node): build it with :meth:`of`."""
-        pos = {i: k for k, i in enumerate(self.ids)}
         present, fill = self.present.copy(), self.fill.copy()
         for n in changed:
             o = old.get(n.id)
@@ -274,7 +274,7 @@ class WorldIndex:
                              o.properties.get("lanes")) != (
                     n.name, n.parent, n.origin, n.bounding_volume, n.properties.get("lanes")):
                 return None
-            k = pos.get(n.id)
+            k = self.position(n.id)
             if k is None:  # not indexed before, and nothing that decides that changed
                 continue
             present[k] = n.state == "present"
@@ -282,6 +282,13 @@ class WorldIndex:
             fill[k] = float(f) if isinstance(f, int | float) and not isinstance(f, bool) else 1.0
         return WorldIndex(list(self.ids), list(self.names), present, self.lo, self.hi,
                           list(self.rack), fill, self.lane)
+
+    def position(self, object_id: str) -> int | None:
+        """Row of ``object_id`` in the index (None if not indexed); the lookup is built once
+        per index, not once per cycle."""
+        if self._positions is None:
+            self._positions = {i: k for k, i in enumerate(self.ids)}
+        return self._positions.get(object_id)
 
     def solid_boxes(self) -> dict[str, tuple[FloatArray, FloatArray]]:
         """World boxes of the present solids (what can go missing), by id."""
@@ -801,9 +808,8 @@ def associate(reports: Sequence[ChangeReport], index: WorldIndex, *, source: str
     out.events = _join(out.events, EventKind.OBSTACLE, p.same_thing_gap, p.obstacle_max_size)
     # 3 (continued). emptied from the look inside alone: a box no report is about
     told |= reported | set(exc_in.values())
-    pos = {i: k for k, i in enumerate(index.ids)}
     for oid, v in seen.items():
-        k = pos.get(oid)
+        k = index.position(oid)
         if k is None or k in told or index.names[k] != "box" or not index.present[k] \
                 or index.fill[k] <= 0:
             continue

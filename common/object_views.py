@@ -201,9 +201,9 @@ def view_objects(model: MapLike, target: MapLike, boxes: Mapping[str, Box], *,
         if np.all(kmin <= kmax):
             b0, b1 = box_keys(lo, hi, res)
             # the sides: the whole box's columns around the interior, at its heights
-            ranges.append((oid, kmin, kmax, np.array([min(b0[0], kmin[0]), min(b0[1], kmin[1]),
-                                                      kmin[2]]),
-                           np.array([max(b1[0], kmax[0]), max(b1[1], kmax[1]), kmax[2]])))
+            k0, k1 = np.minimum(b0, kmin), np.maximum(b1, kmax)
+            k0[2], k1[2] = kmin[2], kmax[2]
+            ranges.append((oid, kmin, kmax, k0, k1))
     if not ranges:
         return []
     pick_m, pick_t = _Picker(model), _Picker(target)
