@@ -107,7 +107,8 @@ from octodiff.common.object_views import ObjectView
 from octodiff.common.scene_graph import SceneGraph, SceneNode
 from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
 
-__all__ = ["AssociationParams", "CycleResult", "WorldIndex", "associate", "shift_events",
+__all__ = ["AssociationParams", "CycleResult", "WorldIndex", "associate",
+           "rack_registrations", "shift_events",
            "SOLID_NAMES", "STRUCTURE_NAMES"]
 
 FloatArray = npt.NDArray[np.float64]
@@ -909,30 +910,46 @@ def _along_a_face(x: _Report, index: WorldIndex, parts: npt.NDArray[np.intp], ma
     return out
 
 
-def shift_events(shifts: Sequence[ObjectShift], index: WorldIndex, *, source: str,
-                 stamp: float, params: AssociationParams | None = None) -> list[ObjectEvent]:
-    """``MOVED`` events of the racks whose registered shift is significant (see the module
-    docstring). A shift is measured against the model map, so what the World Model already
-    moved the rack by since then (its box centre now minus the ``center`` it was measured
-    at) is taken off: a nudge once applied is not reported again. Shifts without a row
-    reference are skipped (a calibration offset cannot be told from a nudge); z is 0 (racks
-    slide on the floor)."""
+def rack_registrations(shifts: Sequence[ObjectShift], index: WorldIndex,
+                       params: AssociationParams | None = None
+                       ) -> dict[str, FloatArray | None]:
+    """What this cycle's registered shifts say of each rack: ``None`` where the rack stands
+    where the World Model has it, the move still to write (z 0: racks slide on the floor)
+    where it was nudged by ``shift_min`` to ``rack_nudge_max``. A shift is measured against
+    the model map, so what the World Model already moved the rack by since then (its box
+    centre now minus the ``center`` it was measured at) is taken off: a nudge once applied
+    is not reported again. Shifts without a row reference (a calibration offset cannot be
+    told from a nudge), of unknown racks or beyond ``rack_nudge_max`` say nothing."""
     p = params or AssociationParams()
     pos = {index.ids[k]: int(k) for k in index.select(("rack",))}
-    out: list[ObjectEvent] = []
+    out: dict[str, FloatArray | None] = {}
     for s in shifts:
         k = pos.get(s.object_id)
         rel = s.relative
         if k is None or rel is None:
             continue
-        c = (index.lo[k] + index.hi[k]) / 2
-        done = c - np.asarray(s.center, np.float64)
+        done = (index.lo[k] + index.hi[k]) / 2 - np.asarray(s.center, np.float64)
         d = np.array([rel[0] - done[0], rel[1] - done[1], 0.0])
         raw = np.array([s.delta[0] - done[0], s.delta[1] - done[1], 0.0])
         size = float(np.linalg.norm(d))
-        if min(size, float(np.linalg.norm(raw))) < p.shift_min or size > p.rack_nudge_max:
+        if size > p.rack_nudge_max:
             continue
+        out[s.object_id] = None if min(size, float(np.linalg.norm(raw))) < p.shift_min else d
+    return out
+
+
+def shift_events(shifts: Sequence[ObjectShift], index: WorldIndex, *, source: str,
+                 stamp: float, params: AssociationParams | None = None) -> list[ObjectEvent]:
+    """``MOVED`` events of the racks whose registered shift is significant (see the module
+    docstring and :func:`rack_registrations`)."""
+    out: list[ObjectEvent] = []
+    for rack, d in rack_registrations(shifts, index, params).items():
+        if d is None:
+            continue
+        k = index.position(rack)
+        assert k is not None  # registrations are of indexed racks
         out.append(_event(EventKind.MOVED, None, source=source, stamp=stamp,
-                          object_id=s.object_id, name="rack", delta=d, center=c,
+                          object_id=rack, name="rack", delta=d,
+                          center=(index.lo[k] + index.hi[k]) / 2,
                           size=index.hi[k] - index.lo[k], volume=0.0))
     return out

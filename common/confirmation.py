@@ -15,9 +15,12 @@ A track is confirmed (emitted once, as one merged :class:`ObjectEvent`) when
   exactly (same volume, confidence and size) below ``certain`` confidence is no new
   observation: every cycle compares the whole map, so a region nobody looked at again is
   reported again unchanged, and the trail of something that moved on must not grow into an
-  obstacle by mere repetition. For a *known object* (``repeats_count_for_objects``) the
-  repeat counts: an object seen going in one glimpse and not looked at again is still gone
-  after ``min_seconds``; what keeps weak evidence about known objects out (a face crossed by
+  obstacle by mere repetition. A new box in a rack is the exception once its report is
+  confident (``extra_certain``): nothing walks through a rack shelf leaving a trail, and a
+  box seen only as the lap ends is reported the same way every cycle while the robot
+  stands. For a *known object* (``repeats_count_for_objects``) the repeat counts: an
+  object seen going in one glimpse and not looked at again is still gone after
+  ``min_seconds``; what keeps weak evidence about known objects out (a face crossed by
   grazing rays) is the look inside the object (`object_views`, association rules 3 and 5),
 * the robots currently reporting it outnumber the robots that reported it and stopped, and
   no other live track about the same object has as much support (two robots telling
@@ -47,7 +50,11 @@ over where it was) moves the window there and keeps its observations (the glimps
 it), one that slides off its earlier box waits.
 A new box is written only once one of its reports is confident (``extra_min_confidence``):
 the edge of a rack surface seen a cell off leaves faint reports that can grow for a while;
-a real box's faint first glimpses count as its observations all the same.
+a real box's faint first glimpses count as its observations all the same. Where racks are
+registered (the comparator has the World Model), a new box is written only while its rack
+is registered where the World Model has it (or its nudge is written): a rack nudged by a
+few cm and seen end-on from afar, before it can be registered, shows its own content as
+what looks like a new box (seed 30).
 Tracks without support for ``expire_seconds`` are forgotten: a transient that never met the
 rules leaves no trace in the model.
 
@@ -56,7 +63,7 @@ Time is sensor time (the reports' stamps), so a replay confirms exactly as the l
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Container, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -114,6 +121,11 @@ class ConfirmationParams(BaseModel):
     certain: float = Field(0.65, ge=0.0, le=1.0, description="a report this confident counts "
                            "as an observation even when it repeats the last one (cells at "
                            "the sensor model's clamping give ~0.72)")
+    extra_certain: float = Field(0.35, ge=0.0, le=1.0, description="a new box's report this "
+                                 "confident counts even when it repeats the last one: a box "
+                                 "in a rack leaves no trail, and one seen only at the end of "
+                                 "a lap is the same map re-compared while the robot stands "
+                                 "(seeds 10 and 22: 0.64 and 0.44, repeated)")
 
 
 @dataclass
@@ -164,6 +176,7 @@ class Confirmer:
         self._next = 0
         self.expired_unconfirmed = 0
         self.same_thing = 0  # new-thing tracks not written: next to one already written
+        self._in_place: Container[str] | None = None
 
     def _spatial_track(self, e: ObjectEvent) -> tuple[str, str]:
         c = np.asarray(e.center)
@@ -179,11 +192,14 @@ class Confirmer:
         self._next += 1
         return ("new", str(self._next))
 
-    def observe(self, robot: str, stamp: float, events: Iterable[ObjectEvent]
-                ) -> list[ObjectEvent]:
+    def observe(self, robot: str, stamp: float, events: Iterable[ObjectEvent],
+                racks_in_place: Container[str] | None = None) -> list[ObjectEvent]:
         """One comparison cycle of ``robot`` (all its current observations). Returns the
         events confirmed by it: writing events for the World Model and ``PERSON`` events
-        for notifications, each once."""
+        for notifications, each once. ``racks_in_place``: the racks registered where the
+        World Model has them (None: nobody registers racks); a new box in any other rack
+        waits, its observations counted (module docstring)."""
+        self._in_place = racks_in_place
         # which track each event is about (a track made by one event is there for the next)
         by_key: dict[tuple[str, str], list[ObjectEvent]] = {}
         fresh: set[tuple[str, str]] = set()
@@ -236,7 +252,9 @@ class Confirmer:
             slot = robot if stands else f"{robot} (hanging)"
             before = t.evidence.get(slot)
             repeat_counts = t.object_id is not None and self.params.repeats_count_for_objects
-            certain = any(e.confidence >= self.params.certain for e in evs)
+            certain = any(e.confidence >= (self.params.extra_certain
+                                           if e.kind is EventKind.EXTRA
+                                           else self.params.certain) for e in evs)
             hung = t.hung[1] if t.hung is not None else 0
             first = (t.observations if stands else hung) == 0
             counts = first or certain or (said == before and repeat_counts) or (
@@ -321,6 +339,9 @@ class Confirmer:
             return None  # not still, not (yet) clearly moving: wait
         if t.kind is EventKind.EXTRA and t.confidence < p.extra_min_confidence:
             return None  # faint so far: a rack surface's edge seen a cell off, or not yet
+        if t.kind is EventKind.EXTRA and self._in_place is not None and (
+                t.parent is None or t.parent not in self._in_place):
+            return None  # its rack not registered in place: maybe its own content, nudged
         if (t.observations < p.min_observations or t.last_seen - t.first_seen < p.min_seconds
                 or len(t.supporters) <= len(t.withdrawn)):
             return None

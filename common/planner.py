@@ -25,6 +25,7 @@ from octodiff.common.association import (
     AssociationParams,
     WorldIndex,
     associate,
+    rack_registrations,
     shift_events,
 )
 from octodiff.common.change_report import ChangeReport
@@ -80,6 +81,8 @@ class WorldModelParams(BaseModel):
     walls_kept: float = Field(_ASSOCIATION.walls_kept, ge=0.0, le=1.0)
     #: a new box in a rack is written once a report of it is at least this confident
     extra_min_confidence: float = Field(_CONFIRMATION.extra_min_confidence, ge=0.0, le=1.0)
+    #: ... and its report counts as another observation, even repeated, from this confidence
+    extra_certain: float = Field(_CONFIRMATION.extra_certain, ge=0.0, le=1.0)
 
     #: a rack's registered shift that is a move (against the model map and its row), m
     shift_min: float = Field(0.021, gt=0.0)
@@ -102,7 +105,8 @@ class WorldModelParams(BaseModel):
             min_observations=self.min_observations, min_seconds=self.min_seconds,
             expire_seconds=self.expire_seconds, person_motion=self.person_motion,
             still_radius=self.still_radius, agree_tolerance=self.agree_tolerance,
-            same_thing_gap=self.same_thing_gap, extra_min_confidence=self.extra_min_confidence)
+            same_thing_gap=self.same_thing_gap, extra_min_confidence=self.extra_min_confidence,
+            extra_certain=self.extra_certain)
 
 
 def _in_footprint(graph: SceneGraph, node_id: str, xy: tuple[float, float]) -> bool:
@@ -178,6 +182,9 @@ class Planner:
         #: where moved objects were when the robots' model maps were made (their first box
         #: before an accepted move): those maps keep showing them there
         self.vacated: dict[str, tuple[FloatArray, FloatArray]] = {}
+        #: per rack, does its latest registration put it where the World Model has it
+        #: (None until some robot's comparator registers racks: then new boxes wait for it)
+        self.racks_in_place: dict[str, bool] | None = None
 
     def set_params(self, params: WorldModelParams) -> None:
         self.params = params
@@ -213,7 +220,13 @@ class Planner:
                                views={v.id: v for v in views}, vacated=self.vacated).events
         out.events += shift_events(shifts, self.index(), source=source, stamp=stamp,
                                    params=p.association())
-        out.confirmed = sorted(self.confirmer.observe(source, stamp, out.events),
+        if shifts:
+            regs = rack_registrations(shifts, self.index(), p.association())
+            self.racks_in_place = (self.racks_in_place or {}) | {
+                r: d is None for r, d in regs.items()}
+        in_place = None if self.racks_in_place is None else {
+            r for r, ok in self.racks_in_place.items() if ok}
+        out.confirmed = sorted(self.confirmer.observe(source, stamp, out.events, in_place),
                                key=lambda e: (e.last_seen, e.sources, e.kind.value,
                                               e.object_id or ""))
         for e in out.confirmed:
@@ -231,6 +244,8 @@ class Planner:
                 continue
             if was is not None and e.object_id is not None:
                 self.vacated.setdefault(e.object_id, was)
+                if self.racks_in_place is not None and e.object_id in self.racks_in_place:
+                    self.racks_in_place[e.object_id] = True  # its nudge written
             self._carry_index(before, u)
             if persist is not None and not persist(u):  # durable before anything builds on it
                 out.stopped = True

@@ -167,6 +167,52 @@ def test_planner_confirms_a_nudge_once_and_not_again() -> None:
         assert out.events == [] and out.updates == []
 
 
+def test_a_new_box_waits_until_its_rack_is_registered_in_place() -> None:
+    """Seed 30: a rack nudged by 4 cm, seen end-on from afar before it could be registered,
+    showed its own content as a new box, written 20 s before the nudge was."""
+    from test_association import rep
+
+    rlo, rhi = G.world_box("rack-2")  # type: ignore[misc]
+    idx = WorldIndex.of(G)
+    taken = idx.select(("box", "upright", "shelf", "slope", "back_panel", "stop"))
+    rng = np.random.default_rng(5)
+    for _ in range(500):  # a free place inside rack-2
+        c = rlo + rng.random(3) * (rhi - rlo)
+        lo, hi = c - 0.05, c + 0.05
+        if not np.any(np.all(hi >= idx.lo[taken] - 0.05, axis=1)
+                      & np.all(lo <= idx.hi[taken] + 0.05, axis=1)):
+            break
+    else:
+        pytest.fail("no free place in rack-2")
+
+    def written(shifts: list[list[ObjectShift]]) -> list[tuple[int, EventKind, str | None]]:
+        planner = Planner(WorldModel(G.copy()), WorldModelParams())
+        out = []
+        for i, sh in enumerate(shifts):
+            grow = 0.002 * i  # seen a little more fully each cycle
+            r = rep("exceeding", lo - grow, hi + grow).model_copy(update={"confidence": 0.6})
+            got = planner.cycle("r1", 1.5 * i, [r], now=1.5 * i, shifts=sh).updates
+            out += [(i, u.event.kind, u.event.object_id or u.event.parent)
+                    for u in got if u.event]
+        return out
+
+    unseen = [s for s in cycle_shifts() if s.object_id != "rack-2"]
+    in_place = [shift(r, CALIB) for r in racks()]
+    # nobody registers racks: the box is written once confirmed
+    assert written([[]] * 6) == [(3, EventKind.EXTRA, "rack-2")]
+    # the others are registered, rack-2 not yet: it waits, its observations counted
+    assert written([unseen] * 8) == []
+    assert written([unseen] * 5 + [in_place] * 2) == [(5, EventKind.EXTRA, "rack-2")]
+    # rack-2 registered nudged: the nudge first, then (what is left) the box
+    assert written([cycle_shifts()] * 6) == [(3, EventKind.MOVED, "rack-2"),
+                                             (4, EventKind.EXTRA, "rack-2")]
+    # registered in place, then seen nudged (more of it seen): it waits for the nudge
+    # again; a cycle that does not register rack-2 leaves it as last registered
+    assert written([in_place] * 2 + [cycle_shifts()] * 6) == [
+        (5, EventKind.MOVED, "rack-2"), (6, EventKind.EXTRA, "rack-2")]
+    assert written([in_place] + [unseen] * 5) == [(3, EventKind.EXTRA, "rack-2")]
+
+
 # ------------------------------------------------------------------------------ services
 
 

@@ -20,6 +20,7 @@ from octodiff.cli.main import app
 from octodiff.common.association import WorldIndex, associate
 from octodiff.common.change_report import ChangeKind, ChangeReport
 from octodiff.common.confirmation import ConfirmationParams, Confirmer
+from octodiff.common.planner import WorldModelParams
 from octodiff.common.worldmodel import WorldModel
 from octodiff.common.worldmodel_messages import EventKind, ObjectEvent
 from octodiff.sim_feeds.scenarios import ScenarioSet, supermarket_situations
@@ -203,6 +204,29 @@ def test_repeated_evidence_of_a_known_object_counts_of_a_new_thing_not() -> None
     # the same for a new thing is the trail of something that moved on: never confirmed
     c = Confirmer(p)
     assert all(c.observe("r1", t, [_obstacle(0.01, 0.3)]) == [] for t in range(10))
+
+
+def _extra(volume: float, confidence: float) -> ObjectEvent:
+    return ObjectEvent(kind=EventKind.EXTRA, name="box", parent="rack-1/L1", center=(1, 2, 1),
+                       size=(0.3, 0.3, 0.2), volume=volume, confidence=confidence)
+
+
+def test_a_confident_new_box_repeated_counts_a_trail_or_a_faint_one_not() -> None:
+    p = ConfirmationParams(min_observations=3, min_seconds=1.0)
+    # a box seen only as the lap ends: the robot stands, the same map is compared again
+    c = Confirmer(p)
+    out = [c.observe("r1", t, [_extra(0.004, 0.44)]) for t in range(4)]
+    assert [[e.kind for e in o] for o in out] == [[], [], [EventKind.EXTRA], []]
+    # as confident, an obstacle in the aisle repeated is still a trail: never confirmed
+    c = Confirmer(p)
+    assert all(c.observe("r1", t, [_obstacle(0.004, 0.44)]) == [] for t in range(10))
+    # a faint new box repeated (a rack surface's edge seen a cell off) is not either
+    c = Confirmer(p)
+    assert all(c.observe("r1", t, [_extra(0.004, 0.30)]) == [] for t in range(10))
+    # the threshold is the planner's to set
+    c = Confirmer(WorldModelParams(min_observations=3, min_seconds=1.0,
+                                   extra_certain=0.5).confirmation())
+    assert all(c.observe("r1", t, [_extra(0.004, 0.44)]) == [] for t in range(10))
 
 
 def test_repeated_or_fading_weak_evidence_is_no_new_observation() -> None:
