@@ -209,7 +209,17 @@ def situations_command(
     intrinsics: Annotated[str, typer.Option(help="vga or qvga")] = "vga",
     odometry: Annotated[bool, typer.Option(help="raw odometry drift on both recordings "
                                            "(default: the robot is localised)")] = False,
-    seed: Annotated[int, typer.Option(help="seed of the situations and of sensor noise")] = 0,
+    seed: Annotated[int | None, typer.Option(
+        help="seed of the situations and of sensor noise [default: 0]")] = None,
+    seeds: Annotated[str | None, typer.Option(
+        help="many draws, e.g. 0-31 or 3,5,8-10: each seed's run in OUT/seed-N/, then the "
+        "counts per seed and per situation (OUT/summary.json)")] = None,
+    jobs: Annotated[int | None, typer.Option(
+        help="with --seeds: seeds run at a time, each in its own process (default: one per "
+        "core)")] = None,
+    summary_only: Annotated[bool, typer.Option(
+        "--summary-only", help="with --seeds: only count what OUT/seed-N/ already holds")
+    ] = False,
     settle: Annotated[float, typer.Option(help="seconds the robot stands still after its "
                                           "lap, its comparator still cycling")] = 5.0,
     mount_calibration: Annotated[bool, typer.Option(
@@ -220,13 +230,16 @@ def situations_command(
     """Drive the robot through every supermarket situation as the live pipeline would (live
     map, a comparison cycle every few frames, association, confirmation, World Model merge
     rule), compare the accepted updates with the expected ones and print the table; writes
-    OUT/situations.json."""
+    OUT/situations.json. With --seeds, every seed is another draw of the supermarket; each
+    runs in OUT/seed-N/ and the counts per seed and per situation are printed and written
+    to OUT/summary.json."""
     import json
 
     from pydantic import ValidationError
 
     from octodiff.common.codec import summarize_validation_error
     from octodiff.sim_feeds.scenarios import SITUATIONS, open_set
+    from octodiff.sim_feeds.situation_seeds import situations_doc
     from octodiff.sim_feeds.situations import (
         SituationConfig,
         markdown_table,
@@ -240,23 +253,27 @@ def situations_command(
                     f"{', '.join(SITUATIONS)}")
     try:
         cfg = SituationConfig(resolution=resolution, frames=frames, cycle_frames=cycle_frames,
-                              intrinsics=intrinsics, odometry=odometry, seed=seed,
+                              intrinsics=intrinsics, odometry=odometry, seed=seed or 0,
                               settle_seconds=settle, mount_calibration=mount_calibration)
     except ValidationError as e:
         raise _fail(summarize_validation_error(e)) from None
+    if seeds is not None:
+        _situation_seeds(seeds, seed, jobs, summary_only, cfg, out, names, markdown, quiet)
+        return
+    if jobs is not None or summary_only:
+        raise _fail("--jobs and --summary-only go with --seeds")
     t0 = time.perf_counter()
     try:
         with err.status("situations", spinner="dots") as st:
             say = None if quiet else (lambda m: st.update(m))
             if say:
                 say("scenario set supermarket")
-            sset = open_set("supermarket", out, seed=seed)
+            sset = open_set("supermarket", out, seed=cfg.seed)
             results = run_situations(sset, cfg, out / "maps", names, progress=say)
     except (ValueError, FileNotFoundError, KeyError) as e:
         raise _fail(str(e)) from None
     total = time.perf_counter() - t0
-    doc = {"schema": "octodiff.eval.situations/1", "config": cfg.model_dump(mode="json"),
-           "seconds": round(total, 2), "situations": [r.to_doc() for r in results]}
+    doc = situations_doc(cfg, results, total)
     out.mkdir(parents=True, exist_ok=True)
     (out / "situations.json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
     ok = sum(r.ok for r in results)
@@ -273,3 +290,74 @@ def situations_command(
     else:
         Console(width=max(Console().width, 120)).print(situations_table(results))
         typer.echo(summary + f"; wrote {out / 'situations.json'}")
+
+
+def _situation_seeds(text: str, seed: int | None, jobs: int | None, summary_only: bool, cfg: Any,
+                     out: Path, names: list[str] | None, markdown: bool, quiet: bool) -> None:
+    """`octodiff eval situations --seeds ...`: every seed's run, then the counts."""
+    import json
+
+    from octodiff.sim_feeds.situation_seeds import (
+        cpu_jobs,
+        load_docs,
+        parse_seeds,
+        run_seeds,
+        summarize,
+    )
+
+    if seed is not None:
+        raise _fail("give --seed or --seeds, not both")
+    try:
+        chosen = parse_seeds(text)
+    except ValueError as e:
+        raise _fail(str(e)) from None
+    n_jobs = cpu_jobs() if jobs is None else jobs
+    if n_jobs < 1:
+        raise _fail(f"--jobs must be >= 1, got {n_jobs}")
+    t0 = time.perf_counter()
+    try:
+        if summary_only:
+            docs = load_docs(out, chosen)
+        else:
+            done: list[int] = []
+
+            def say(s: int, doc: dict[str, Any]) -> None:
+                done.append(s)
+                if not quiet:
+                    ok = sum(r["ok"] for r in doc["situations"])
+                    err.print(f"seed {s}: {ok}/{len(doc['situations'])} correct "
+                              f"({len(done)} of {len(chosen)} seeds, "
+                              f"{time.perf_counter() - t0:.0f} s)")
+
+            if not quiet:
+                err.print(f"{len(chosen)} seed(s), {min(n_jobs, len(chosen))} at a time, "
+                          f"in {out}/seed-N/")
+            docs = run_seeds(chosen, cfg, out, names, n_jobs, say)
+        summary = summarize(docs)
+    except (ValueError, FileNotFoundError, KeyError, RuntimeError) as e:
+        raise _fail(str(e)) from None
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "summary.json").write_text(json.dumps(summary.to_doc(), indent=2), encoding="utf-8")
+    line = (f"{summary.correct}/{summary.situations} correct, {summary.false_updates} false "
+            f"update(s) over {len(chosen)} seed(s); {time.perf_counter() - t0:.0f} s")
+    if markdown:
+        typer.echo(summary.markdown())
+        typer.echo("")
+        typer.echo(line)
+        return
+    t = Table(title="situations per seed")
+    for c in ("seed", "correct", "false updates", "not right"):
+        t.add_column(c)
+    for r in summary.rows:
+        t.add_row(str(r.seed), f"{r.correct}/{r.situations}", str(r.false_updates), r.text(),
+                  style=None if r.correct == r.situations else "yellow")
+    p = Table(title="per situation")
+    for c in ("situation", "correct", "seeds not right"):
+        p.add_column(c)
+    for k, (c, n, w) in summary.per_situation.items():
+        p.add_row(k, f"{c}/{n}", ", ".join(map(str, w)) or "-",
+                  style=None if c == n else "yellow")
+    con = Console(width=max(Console().width, 120))
+    con.print(t)
+    con.print(p)
+    typer.echo(line + f"; wrote {out / 'summary.json'}")
