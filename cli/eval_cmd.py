@@ -317,7 +317,7 @@ def _situation_seeds(text: str, seed: int | None, jobs: int | None, summary_only
     t0 = time.perf_counter()
     try:
         if summary_only:
-            docs = load_docs(out, chosen)
+            docs = load_docs(out, chosen, names)
         else:
             done: list[int] = []
 

@@ -938,12 +938,15 @@ def rack_registrations(shifts: Sequence[ObjectShift], index: WorldIndex,
     return out
 
 
-def shift_events(shifts: Sequence[ObjectShift], index: WorldIndex, *, source: str,
-                 stamp: float, params: AssociationParams | None = None) -> list[ObjectEvent]:
+def shift_events(shifts: Sequence[ObjectShift] | Mapping[str, FloatArray | None],
+                 index: WorldIndex, *, source: str, stamp: float,
+                 params: AssociationParams | None = None) -> list[ObjectEvent]:
     """``MOVED`` events of the racks whose registered shift is significant (see the module
-    docstring and :func:`rack_registrations`)."""
+    docstring and :func:`rack_registrations`; ``shifts`` may be its result already)."""
+    regs = shifts if isinstance(shifts, Mapping) else rack_registrations(shifts, index,
+                                                                          params)
     out: list[ObjectEvent] = []
-    for rack, d in rack_registrations(shifts, index, params).items():
+    for rack, d in regs.items():
         if d is None:
             continue
         k = index.position(rack)

@@ -52,9 +52,10 @@ A new box is written only once one of its reports is confident (``extra_min_conf
 the edge of a rack surface seen a cell off leaves faint reports that can grow for a while;
 a real box's faint first glimpses count as its observations all the same. Where racks are
 registered (the comparator has the World Model), a new box is written only while its rack
-is registered where the World Model has it (or its nudge is written): a rack nudged by a
-few cm and seen end-on from afar, before it can be registered, shows its own content as
-what looks like a new box (seed 30).
+is registered where the World Model has it (or its nudge is written, which starts its
+count over), or after ``rack_wait_seconds``: a rack nudged by a few cm and seen end-on from
+afar, before it can be registered, shows its own content as what looks like a new box
+(seed 30); a rack that is never registered (a short row) still gets its new boxes.
 Tracks without support for ``expire_seconds`` are forgotten: a transient that never met the
 rules leaves no trace in the model.
 
@@ -118,6 +119,12 @@ class ConfirmationParams(BaseModel):
                                         "reached 0.39-0.71, the slivers of rack surfaces "
                                         "seen a cell off written as new boxes 0.24-0.31 "
                                         "(and one 0.50)")
+    rack_wait_seconds: float = Field(30.0, ge=0.0, description="where racks are registered, "
+                                     "a new box in a rack not registered in place waits at "
+                                     "most this long after it was first seen (a rack in a "
+                                     "short row, or seen only from afar, may never be): "
+                                     "seed 30's nudged rack was registered 22 s after its "
+                                     "content was first seen off, s")
     certain: float = Field(0.65, ge=0.0, le=1.0, description="a report this confident counts "
                            "as an observation even when it repeats the last one (cells at "
                            "the sensor model's clamping give ~0.72)")
@@ -340,7 +347,8 @@ class Confirmer:
         if t.kind is EventKind.EXTRA and t.confidence < p.extra_min_confidence:
             return None  # faint so far: a rack surface's edge seen a cell off, or not yet
         if t.kind is EventKind.EXTRA and self._in_place is not None and (
-                t.parent is None or t.parent not in self._in_place):
+                t.parent is None or t.parent not in self._in_place) and (
+                t.last_seen - t.first_seen < p.rack_wait_seconds):
             return None  # its rack not registered in place: maybe its own content, nudged
         if (t.observations < p.min_observations or t.last_seen - t.first_seen < p.min_seconds
                 or len(t.supporters) <= len(t.withdrawn)):
@@ -398,6 +406,13 @@ class Confirmer:
             del self.tracks[key]
             for s in self._by_robot.values():
                 s.discard(key)
+
+    def restart_new_in(self, parent: str, stamp: float) -> None:
+        """Count the new boxes in ``parent`` afresh from ``stamp`` (its nudge was written:
+        what was seen of them before may have been its own content, seen off)."""
+        for t in self.tracks.values():
+            if t.kind is EventKind.EXTRA and t.parent == parent and not t.emitted:
+                t.observations, t.first_seen, t.hung = 0, stamp, None
 
     def forget_object(self, object_id: str) -> None:
         """Drop the tracks about ``object_id`` (after the World Model changed it, the old

@@ -83,6 +83,8 @@ class WorldModelParams(BaseModel):
     extra_min_confidence: float = Field(_CONFIRMATION.extra_min_confidence, ge=0.0, le=1.0)
     #: ... and its report counts as another observation, even repeated, from this confidence
     extra_certain: float = Field(_CONFIRMATION.extra_certain, ge=0.0, le=1.0)
+    #: ... and waits for its rack to be registered in place at most this long, s
+    rack_wait_seconds: float = Field(_CONFIRMATION.rack_wait_seconds, ge=0.0)
 
     #: a rack's registered shift that is a move (against the model map and its row), m
     shift_min: float = Field(0.021, gt=0.0)
@@ -106,7 +108,7 @@ class WorldModelParams(BaseModel):
             expire_seconds=self.expire_seconds, person_motion=self.person_motion,
             still_radius=self.still_radius, agree_tolerance=self.agree_tolerance,
             same_thing_gap=self.same_thing_gap, extra_min_confidence=self.extra_min_confidence,
-            extra_certain=self.extra_certain)
+            extra_certain=self.extra_certain, rack_wait_seconds=self.rack_wait_seconds)
 
 
 def _in_footprint(graph: SceneGraph, node_id: str, xy: tuple[float, float]) -> bool:
@@ -218,10 +220,9 @@ class Planner:
         out.events = associate(kept, self.index(), source=source, stamp=stamp, robots=robots,
                                params=p.association(),
                                views={v.id: v for v in views}, vacated=self.vacated).events
-        out.events += shift_events(shifts, self.index(), source=source, stamp=stamp,
-                                   params=p.association())
-        if shifts:
-            regs = rack_registrations(shifts, self.index(), p.association())
+        regs = rack_registrations(shifts, self.index(), p.association())
+        out.events += shift_events(regs, self.index(), source=source, stamp=stamp)
+        if shifts:  # this robot registers racks (those without a row reference: not yet)
             self.racks_in_place = (self.racks_in_place or {}) | {
                 r: d is None for r, d in regs.items()}
         in_place = None if self.racks_in_place is None else {
@@ -239,13 +240,19 @@ class Planner:
                 e.kind is EventKind.MOVED and e.object_id is not None
                 and e.object_id in before) else None
             u = self.wm.accept(e, stamp=now)
+            rack_move = (e.kind is EventKind.MOVED and e.object_id is not None
+                         and self.racks_in_place is not None
+                         and e.object_id in self.racks_in_place)
+            if rack_move and e.object_id is not None and self.racks_in_place is not None:
+                # its nudge written (or refused: then nothing more will come of it); the
+                # new boxes seen in it so far may be its own content seen off: start over
+                self.racks_in_place[e.object_id] = True
+                self.confirmer.restart_new_in(e.object_id, stamp)
             if isinstance(u, Rejection):
                 self.rejected[u.reason] += 1
                 continue
             if was is not None and e.object_id is not None:
                 self.vacated.setdefault(e.object_id, was)
-                if self.racks_in_place is not None and e.object_id in self.racks_in_place:
-                    self.racks_in_place[e.object_id] = True  # its nudge written
             self._carry_index(before, u)
             if persist is not None and not persist(u):  # durable before anything builds on it
                 out.stopped = True

@@ -96,11 +96,15 @@ def run_seeds(seeds: Sequence[int], cfg: SituationConfig, out: Path,
     A seed that fails raises once the others are finished (their documents are written)."""
     if jobs < 1:
         raise ValueError(f"jobs must be >= 1, got {jobs}")
+    if not seeds:
+        return {}
     docs: dict[int, dict[str, Any]] = {}
     failed: list[tuple[int, BaseException]] = []
+    workers = min(jobs, len(seeds))
     # spawn, not fork: the parent may hold numba's and zenoh's threads
-    with ProcessPoolExecutor(max_workers=min(jobs, len(seeds)), mp_context=get_context("spawn"),
-                             initializer=_share_threads, initargs=(jobs,)) as pool:
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"),
+                               initializer=_share_threads, initargs=(workers,))
+    try:
         futures = {pool.submit(run_seed, cfg.model_copy(update={"seed": s}),
                                seed_dir(out, s), only): s for s in seeds}
         for f in as_completed(futures):
@@ -112,6 +116,10 @@ def run_seeds(seeds: Sequence[int], cfg: SituationConfig, out: Path,
                 continue
             if progress is not None:
                 progress(s, docs[s])
+    except BaseException:  # Ctrl-C: no further seeds
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    pool.shutdown()
     if failed:
         s, e = min(failed, key=lambda x: x[0])
         raise RuntimeError(f"seed {s} failed: {e}" + (
@@ -194,14 +202,19 @@ def summarize(docs: Mapping[int, Mapping[str, Any]]) -> SeedsSummary:
     return SeedsSummary(rows, per)
 
 
-def load_docs(out: Path, seeds: Sequence[int]) -> dict[int, dict[str, Any]]:
-    """The ``situations.json`` documents written under ``out`` for ``seeds``."""
+def load_docs(out: Path, seeds: Sequence[int], only: Sequence[str] | None = None
+              ) -> dict[int, dict[str, Any]]:
+    """The ``situations.json`` documents written under ``out`` for ``seeds`` (their
+    situations in ``only``, if given)."""
     docs = {}
     for s in seeds:
         p = seed_dir(out, s) / "situations.json"
         if not p.is_file():
             raise FileNotFoundError(f"seed {s} has not been run (no {p})")
-        docs[s] = json.loads(p.read_text(encoding="utf-8"))
+        doc = json.loads(p.read_text(encoding="utf-8"))
+        if only and isinstance(doc.get("situations"), list):
+            doc["situations"] = [r for r in doc["situations"] if r.get("situation") in only]
+        docs[s] = doc
     return docs
 
 

@@ -185,8 +185,9 @@ def test_a_new_box_waits_until_its_rack_is_registered_in_place() -> None:
     else:
         pytest.fail("no free place in rack-2")
 
-    def written(shifts: list[list[ObjectShift]]) -> list[tuple[int, EventKind, str | None]]:
-        planner = Planner(WorldModel(G.copy()), WorldModelParams())
+    def written(shifts: list[list[ObjectShift]], params: WorldModelParams | None = None
+                ) -> list[tuple[int, EventKind, str | None]]:
+        planner = Planner(WorldModel(G.copy()), params or WorldModelParams())
         out = []
         for i, sh in enumerate(shifts):
             grow = 0.002 * i  # seen a little more fully each cycle
@@ -203,14 +204,28 @@ def test_a_new_box_waits_until_its_rack_is_registered_in_place() -> None:
     # the others are registered, rack-2 not yet: it waits, its observations counted
     assert written([unseen] * 8) == []
     assert written([unseen] * 5 + [in_place] * 2) == [(5, EventKind.EXTRA, "rack-2")]
-    # rack-2 registered nudged: the nudge first, then (what is left) the box
-    assert written([cycle_shifts()] * 6) == [(3, EventKind.MOVED, "rack-2"),
-                                             (4, EventKind.EXTRA, "rack-2")]
+    # ... at most rack_wait_seconds: a rack that is never registered gets its new boxes
+    assert written([unseen] * 8, WorldModelParams(rack_wait_seconds=7.0)) == [
+        (5, EventKind.EXTRA, "rack-2")]  # seen from 0 s, 7.5 s at cycle 5
+    # rack-2 registered nudged: the nudge first; then the box, counted afresh (what was
+    # seen before may have been the rack's own content)
+    assert written([cycle_shifts()] * 8) == [(3, EventKind.MOVED, "rack-2"),
+                                             (6, EventKind.EXTRA, "rack-2")]
     # registered in place, then seen nudged (more of it seen): it waits for the nudge
     # again; a cycle that does not register rack-2 leaves it as last registered
-    assert written([in_place] * 2 + [cycle_shifts()] * 6) == [
-        (5, EventKind.MOVED, "rack-2"), (6, EventKind.EXTRA, "rack-2")]
+    assert written([in_place] * 2 + [cycle_shifts()] * 8) == [
+        (5, EventKind.MOVED, "rack-2"), (8, EventKind.EXTRA, "rack-2")]
     assert written([in_place] + [unseen] * 5) == [(3, EventKind.EXTRA, "rack-2")]
+    # shifts without a row reference (a fixed file without rows, or a row not seen yet)
+    # put no rack in place: its new boxes wait out rack_wait_seconds
+    alone = [shift(r, CALIB, reference=None) for r in racks()]
+    assert written([alone] * 8) == []
+    assert written([alone] * 8, WorldModelParams(rack_wait_seconds=7.0)) == [
+        (5, EventKind.EXTRA, "rack-2")]
+    # a refused nudge (below the World Model's move tolerance): the rack still reads
+    # nudged, so its new boxes wait out rack_wait_seconds, counted from the refusal
+    tol = WorldModelParams(move_tolerance=0.1, rack_wait_seconds=7.0)
+    assert written([cycle_shifts()] * 10, tol) == [(8, EventKind.EXTRA, "rack-2")]
 
 
 # ------------------------------------------------------------------------------ services

@@ -111,7 +111,20 @@ def test_bad_seed_options_are_refused_and_a_failing_seed_named(out: Path) -> Non
                        (["--seeds", "5", "--summary-only"], "seed 5 has not been run")):
         r = CliRunner().invoke(app, ["eval", "situations", *args, "--out", str(out)])
         assert r.exit_code == 2 and what in " ".join(r.output.split()), (args, r.output)
-    cfg = SituationConfig(resolution=0.08, intrinsics="qvga", frames=40, model_frames=40)
+    # a seed that fails (its set unreadable) is named once the others are done
+    bad = seed_dir(out, 7) / "set"
+    bad.mkdir(parents=True)
+    (bad / "set.yaml").write_text("{not: [yaml")
+    cfg = SituationConfig(resolution=0.08, intrinsics="qvga", frames=40, model_frames=40,
+                          cycle_frames=2)
+    done: list[int] = []
+    with pytest.raises(RuntimeError, match=r"^seed 7 failed: ") as e:
+        run_seeds([7, 0], cfg, out, ["pallet-missing"], jobs=2,
+                  progress=lambda s, d: done.append(s))
+    assert "more seed" not in str(e.value) and done == [0]
+    doc = json.loads((seed_dir(out, 0) / "situations.json").read_text())
+    assert doc["config"]["model_frames"] == 40  # this run's, written
+    assert [r["situation"] for r in doc["situations"]] == ["pallet-missing"]
     with pytest.raises(RuntimeError, match=r"seed 0 failed: unknown situations: nope.*"
                                            r"\(and 1 more seed"):
         run_seeds([1, 0], cfg, out, ["nope"], jobs=2)
