@@ -233,18 +233,13 @@ def situations_command(
     OUT/situations.json. With --seeds, every seed is another draw of the supermarket; each
     runs in OUT/seed-N/ and the counts per seed and per situation are printed and written
     to OUT/summary.json."""
-    import json
 
     from pydantic import ValidationError
 
     from octodiff.common.codec import summarize_validation_error
-    from octodiff.sim_feeds.scenarios import SITUATIONS, open_set
-    from octodiff.sim_feeds.situation_seeds import situations_doc
-    from octodiff.sim_feeds.situations import (
-        SituationConfig,
-        markdown_table,
-        run_situations,
-    )
+    from octodiff.sim_feeds.scenarios import SITUATIONS
+    from octodiff.sim_feeds.situation_seeds import run_and_write
+    from octodiff.sim_feeds.situations import SituationConfig, markdown_table
 
     names = [n.strip() for o in only or [] for n in o.split(",") if n.strip()] or None
     unknown = sorted(set(names or ()) - set(SITUATIONS))
@@ -262,20 +257,13 @@ def situations_command(
         return
     if jobs is not None or summary_only:
         raise _fail("--jobs and --summary-only go with --seeds")
-    t0 = time.perf_counter()
     try:
         with err.status("situations", spinner="dots") as st:
             say = None if quiet else (lambda m: st.update(m))
-            if say:
-                say("scenario set supermarket")
-            sset = open_set("supermarket", out, seed=cfg.seed)
-            results = run_situations(sset, cfg, out / "maps", names, progress=say)
+            results, doc = run_and_write(cfg, out, names, progress=say)
     except (ValueError, FileNotFoundError, KeyError) as e:
         raise _fail(str(e)) from None
-    total = time.perf_counter() - t0
-    doc = situations_doc(cfg, results, total)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "situations.json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
+    total = float(doc["seconds"])
     ok = sum(r.ok for r in results)
     false = sum(len(r.false_updates) for r in results)
     summary = (f"{ok}/{len(results)} correct, {false} false update(s); resolution "

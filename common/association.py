@@ -84,10 +84,11 @@ Missing reports that fit nothing or the old place of an object whose move was ac
 exceeding reports inside a present solid without a missing partner, are explained already
 (counted, not reported).
 
-**Registered shifts** (:func:`shift_events`, after the rules): a rack whose own cells sit
-shifted in the target map (:mod:`~octodiff.common.object_shift`) by at least ``shift_min``,
-both against the model map and against its row's median (a calibration error shifts a whole
-row; a nudge one rack), is ``MOVED`` by its shift relative to its row: a nudge of 3-5 cm is
+**Registered shifts** (:func:`rack_registrations`, then :func:`shift_events`, after the
+rules): a rack whose own cells sit shifted in the target map
+(:mod:`~octodiff.common.object_shift`) by at least ``shift_min``, both against the model
+map and against its row's median (a calibration error shifts a whole row; a nudge one
+rack), is ``MOVED`` by its shift relative to its row: a nudge of 3-5 cm is
 about one cell, which the voxel comparison takes for misregistration.
 """
 
@@ -919,14 +920,14 @@ def rack_registrations(shifts: Sequence[ObjectShift], index: WorldIndex,
     the model map, so what the World Model already moved the rack by since then (its box
     centre now minus the ``center`` it was measured at) is taken off: a nudge once applied
     is not reported again. Shifts without a row reference (a calibration offset cannot be
-    told from a nudge), of unknown racks or beyond ``rack_nudge_max`` say nothing."""
+    told from a nudge), of unknown or absent racks or beyond ``rack_nudge_max`` say
+    nothing."""
     p = params or AssociationParams()
-    pos = {index.ids[k]: int(k) for k in index.select(("rack",))}
     out: dict[str, FloatArray | None] = {}
     for s in shifts:
-        k = pos.get(s.object_id)
+        k = index.position(s.object_id)
         rel = s.relative
-        if k is None or rel is None:
+        if k is None or index.names[k] != "rack" or not index.present[k] or rel is None:
             continue
         done = (index.lo[k] + index.hi[k]) / 2 - np.asarray(s.center, np.float64)
         d = np.array([rel[0] - done[0], rel[1] - done[1], 0.0])
@@ -938,19 +939,15 @@ def rack_registrations(shifts: Sequence[ObjectShift], index: WorldIndex,
     return out
 
 
-def shift_events(shifts: Sequence[ObjectShift] | Mapping[str, FloatArray | None],
-                 index: WorldIndex, *, source: str, stamp: float,
-                 params: AssociationParams | None = None) -> list[ObjectEvent]:
-    """``MOVED`` events of the racks whose registered shift is significant (see the module
-    docstring and :func:`rack_registrations`; ``shifts`` may be its result already)."""
-    regs = shifts if isinstance(shifts, Mapping) else rack_registrations(shifts, index,
-                                                                          params)
+def shift_events(registrations: Mapping[str, FloatArray | None], index: WorldIndex, *,
+                 source: str, stamp: float) -> list[ObjectEvent]:
+    """``MOVED`` events of the racks :func:`rack_registrations` found nudged (see the
+    module docstring)."""
     out: list[ObjectEvent] = []
-    for rack, d in regs.items():
-        if d is None:
-            continue
+    for rack, d in registrations.items():
         k = index.position(rack)
-        assert k is not None  # registrations are of indexed racks
+        if d is None or k is None:
+            continue
         out.append(_event(EventKind.MOVED, None, source=source, stamp=stamp,
                           object_id=rack, name="rack", delta=d,
                           center=(index.lo[k] + index.hi[k]) / 2,

@@ -183,7 +183,6 @@ class Confirmer:
         self._next = 0
         self.expired_unconfirmed = 0
         self.same_thing = 0  # new-thing tracks not written: next to one already written
-        self._in_place: Container[str] | None = None
 
     def _spatial_track(self, e: ObjectEvent) -> tuple[str, str]:
         c = np.asarray(e.center)
@@ -206,7 +205,6 @@ class Confirmer:
         for notifications, each once. ``racks_in_place``: the racks registered where the
         World Model has them (None: nobody registers racks); a new box in any other rack
         waits, its observations counted (module docstring)."""
-        self._in_place = racks_in_place
         # which track each event is about (a track made by one event is there for the next)
         by_key: dict[tuple[str, str], list[ObjectEvent]] = {}
         fresh: set[tuple[str, str]] = set()
@@ -280,7 +278,7 @@ class Confirmer:
                 gone.withdrawn.add(robot)
         self._by_robot[robot] = seen
         out = [ev for t in sorted(self.tracks.values(), key=lambda t: t.key)
-               if (ev := self._maybe_emit(t)) is not None]
+               if (ev := self._maybe_emit(t, racks_in_place)) is not None]
         self._expire(stamp)
         return out
 
@@ -332,7 +330,8 @@ class Confirmer:
         else:
             t.drift = max(t.drift, d)
 
-    def _maybe_emit(self, t: Track) -> ObjectEvent | None:
+    def _maybe_emit(self, t: Track, racks_in_place: Container[str] | None
+                    ) -> ObjectEvent | None:
         p = self.params
         if t.emitted or not t.supporters:
             return None
@@ -346,8 +345,8 @@ class Confirmer:
             return None  # not still, not (yet) clearly moving: wait
         if t.kind is EventKind.EXTRA and t.confidence < p.extra_min_confidence:
             return None  # faint so far: a rack surface's edge seen a cell off, or not yet
-        if t.kind is EventKind.EXTRA and self._in_place is not None and (
-                t.parent is None or t.parent not in self._in_place) and (
+        if t.kind is EventKind.EXTRA and racks_in_place is not None and (
+                t.parent is None or t.parent not in racks_in_place) and (
                 t.last_seen - t.first_seen < p.rack_wait_seconds):
             return None  # its rack not registered in place: maybe its own content, nudged
         if (t.observations < p.min_observations or t.last_seen - t.first_seen < p.min_seconds

@@ -44,7 +44,7 @@ the model map, and racks of one row (seen from the same aisle) are displaced ali
 :func:`~.worldmodel_regions.fixed_from_worldmodel`) when the group has at least
 ``min_group`` estimates: ``delta - reference`` is the shift relative to its row, what a
 nudge is (the end racks of a row, seen partly around a corner, still differ by up to 3.4 cm;
-:func:`~.association.shift_events` asks for both).
+:func:`~.association.rack_registrations` asks for both).
 
 Per cycle. The model map does not change during a run: its cells in and around each box
 (and their hits against themselves, the model's side of the sub-cell fit) are made once and

@@ -184,9 +184,9 @@ class Planner:
         #: where moved objects were when the robots' model maps were made (their first box
         #: before an accepted move): those maps keep showing them there
         self.vacated: dict[str, tuple[FloatArray, FloatArray]] = {}
-        #: per rack, does its latest registration put it where the World Model has it
+        #: the racks whose latest registration puts them where the World Model has them
         #: (None until some robot's comparator registers racks: then new boxes wait for it)
-        self.racks_in_place: dict[str, bool] | None = None
+        self.racks_in_place: set[str] | None = None
 
     def set_params(self, params: WorldModelParams) -> None:
         self.params = params
@@ -223,11 +223,11 @@ class Planner:
         regs = rack_registrations(shifts, self.index(), p.association())
         out.events += shift_events(regs, self.index(), source=source, stamp=stamp)
         if shifts:  # this robot registers racks (those without a row reference: not yet)
-            self.racks_in_place = (self.racks_in_place or {}) | {
-                r: d is None for r, d in regs.items()}
-        in_place = None if self.racks_in_place is None else {
-            r for r, ok in self.racks_in_place.items() if ok}
-        out.confirmed = sorted(self.confirmer.observe(source, stamp, out.events, in_place),
+            racks = self.racks_in_place = self.racks_in_place or set()
+            racks |= {r for r, d in regs.items() if d is None}
+            racks -= {r for r, d in regs.items() if d is not None}
+        out.confirmed = sorted(self.confirmer.observe(source, stamp, out.events,
+                                                      self.racks_in_place),
                                key=lambda e: (e.last_seen, e.sources, e.kind.value,
                                               e.object_id or ""))
         for e in out.confirmed:
@@ -240,13 +240,11 @@ class Planner:
                 e.kind is EventKind.MOVED and e.object_id is not None
                 and e.object_id in before) else None
             u = self.wm.accept(e, stamp=now)
-            rack_move = (e.kind is EventKind.MOVED and e.object_id is not None
-                         and self.racks_in_place is not None
-                         and e.object_id in self.racks_in_place)
-            if rack_move and e.object_id is not None and self.racks_in_place is not None:
+            if (self.racks_in_place is not None and e.kind is EventKind.MOVED
+                    and e.name == "rack" and e.object_id is not None):
                 # its nudge written (or refused: then nothing more will come of it); the
                 # new boxes seen in it so far may be its own content seen off: start over
-                self.racks_in_place[e.object_id] = True
+                self.racks_in_place.add(e.object_id)
                 self.confirmer.restart_new_in(e.object_id, stamp)
             if isinstance(u, Rejection):
                 self.rejected[u.reason] += 1

@@ -22,10 +22,10 @@ from multiprocessing import get_context
 from pathlib import Path
 from typing import Any
 
-from octodiff.sim_feeds.situations import SituationConfig
+from octodiff.sim_feeds.situations import SituationConfig, SituationResult
 
-__all__ = ["SeedRow", "SeedsSummary", "cpu_jobs", "load_docs", "parse_seeds", "run_seed",
-           "run_seeds", "seed_dir", "situations_doc", "summarize"]
+__all__ = ["SeedRow", "SeedsSummary", "cpu_jobs", "load_docs", "parse_seeds", "run_and_write",
+           "run_seed", "run_seeds", "seed_dir", "situations_doc", "summarize"]
 
 SCHEMA = "octodiff.eval.situations/1"
 SUMMARY_SCHEMA = "octodiff.eval.situation-seeds/1"
@@ -56,27 +56,37 @@ def seed_dir(out: Path, seed: int) -> Path:
     return out / f"seed-{seed}"
 
 
-def situations_doc(cfg: SituationConfig, results: Sequence[Any], seconds: float
+def situations_doc(cfg: SituationConfig, results: Sequence[SituationResult], seconds: float
                    ) -> dict[str, Any]:
     """The ``situations.json`` document of one run."""
     return {"schema": SCHEMA, "config": cfg.model_dump(mode="json"),
             "seconds": round(seconds, 2), "situations": [r.to_doc() for r in results]}
 
 
-def run_seed(cfg: SituationConfig, out: Path, only: Sequence[str] | None = None
-             ) -> dict[str, Any]:
+def run_and_write(cfg: SituationConfig, out: Path, only: Sequence[str] | None = None,
+                  progress: Callable[[str], None] | None = None
+                  ) -> tuple[list[SituationResult], dict[str, Any]]:
     """Run the situations of seed ``cfg.seed`` with ``out`` as its folder (``set/`` and
-    ``maps/`` caches, ``situations.json``); returns the document."""
+    ``maps/`` caches) and write ``out/situations.json``; returns the results and that
+    document."""
     from octodiff.sim_feeds.scenarios import open_set
     from octodiff.sim_feeds.situations import run_situations
 
     t0 = time.perf_counter()
+    if progress is not None:
+        progress("scenario set supermarket")
     sset = open_set("supermarket", out, seed=cfg.seed)
-    results = run_situations(sset, cfg, out / "maps", only)
+    results = run_situations(sset, cfg, out / "maps", only, progress=progress)
     doc = situations_doc(cfg, results, time.perf_counter() - t0)
     out.mkdir(parents=True, exist_ok=True)
     (out / "situations.json").write_text(json.dumps(doc, indent=2), encoding="utf-8")
-    return doc
+    return results, doc
+
+
+def run_seed(cfg: SituationConfig, out: Path, only: Sequence[str] | None = None
+             ) -> dict[str, Any]:
+    """:func:`run_and_write` in a worker: only the document comes back."""
+    return run_and_write(cfg, out, only)[1]
 
 
 def _share_threads(jobs: int) -> None:

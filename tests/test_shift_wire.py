@@ -19,7 +19,12 @@ import zenoh
 from netutil import free_port, wait_alive, wait_for
 from test_object_shift import RES, Y0, cells_of, leafset, rack_box, rack_cuboids
 
-from octodiff.common.association import AssociationParams, WorldIndex, shift_events
+from octodiff.common.association import (
+    AssociationParams,
+    WorldIndex,
+    rack_registrations,
+    shift_events,
+)
 from octodiff.common.change_detection import InconsistentCells
 from octodiff.common.change_messages import ChangeReports, InconsistentCellsMessage
 from octodiff.common.codec import ZENOH_ENCODING, DecodeError, decode, encode
@@ -29,7 +34,7 @@ from octodiff.common.object_shift import ObjectShift
 from octodiff.common.occupancy_map import OccupancyMap
 from octodiff.common.planner import Planner, WorldModelParams
 from octodiff.common.worldmodel import WorldModel
-from octodiff.common.worldmodel_messages import EventKind, Notification
+from octodiff.common.worldmodel_messages import EventKind, Notification, ObjectEvent
 from octodiff.common.worldmodel_regions import fixed_from_worldmodel
 from octodiff.services.base import ServiceThread
 from octodiff.services.clusterer import ClustererService
@@ -111,7 +116,13 @@ def test_a_bad_shift_is_a_decode_error() -> None:
 
 def test_shift_events_move_a_rack_nudged_against_its_row() -> None:
     idx = WorldIndex.of(G)
-    ev = shift_events(cycle_shifts(), idx, source="r1", stamp=5.0)
+
+    def moves(shifts: list[ObjectShift], params: AssociationParams | None = None
+              ) -> list[ObjectEvent]:
+        return shift_events(rack_registrations(shifts, idx, params), idx, source="r1",
+                            stamp=5.0)
+
+    ev = moves(cycle_shifts())
     assert [e.object_id for e in ev] == ["rack-2"]
     e = ev[0]
     assert e.kind is EventKind.MOVED and e.name == "rack" and e.sources == ("r1",)
@@ -122,20 +133,19 @@ def test_shift_events_move_a_rack_nudged_against_its_row() -> None:
     # below the threshold (relative or against the model map), no row reference, not a
     # rack, unknown id: nothing
     small = [shift("rack-2", CALIB + NUDGE * 0.5)]
-    assert shift_events(small, idx, source="r1", stamp=5.0) == []
+    assert moves(small) == []
     cancelled = [shift("rack-2", np.zeros(3), reference=-NUDGE)]  # row moved, rack did not
-    assert shift_events(cancelled, idx, source="r1", stamp=5.0) == []
+    assert moves(cancelled) == []
     alone = [shift("rack-2", CALIB + NUDGE, reference=None)]
-    assert shift_events(alone, idx, source="r1", stamp=5.0) == []
+    assert moves(alone) == []
     box = sorted(n.id for n in G.of_name("box"))[0]
-    assert shift_events([shift(box, CALIB + NUDGE)], idx, source="r1", stamp=5.0) == []
+    assert moves([shift(box, CALIB + NUDGE)]) == []
     unknown = shift("rack-2", CALIB + NUDGE).model_copy(update={"object_id": "nowhere"})
-    assert shift_events([unknown], idx, source="r1", stamp=5.0) == []
+    assert moves([unknown]) == []
     # a larger threshold, or a shift too large for a nudge
-    assert shift_events(cycle_shifts(), idx, source="r1", stamp=5.0,
-                        params=AssociationParams(shift_min=0.05)) == []
+    assert moves(cycle_shifts(), AssociationParams(shift_min=0.05)) == []
     far = [shift("rack-2", CALIB + NUDGE * 4)]
-    assert shift_events(far, idx, source="r1", stamp=5.0) == []
+    assert moves(far) == []
 
 
 def test_planner_confirms_a_nudge_once_and_not_again() -> None:
